@@ -1,0 +1,172 @@
+"""The `iu` command line: train, eval, video, tasks, sweep, plot, bench."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+
+def _cmd_tasks(args: argparse.Namespace) -> int:
+    from iu.tasks import suite
+
+    for task in suite(args.kind, blocks=args.blocks, pad=args.pad):
+        print(task)
+    return 0
+
+
+def _train_config(args: argparse.Namespace, agent_fields: list[str], train_fields: list[str]):
+    from iu.agent import AgentConfig
+    from iu.experiments import presets
+    from iu.experiments.cliargs import overrides
+    from iu.experiments.train import TrainConfig
+
+    train_over = overrides(args, train_fields)
+    agent_over = overrides(args, agent_fields)
+    if args.full:
+        if "steps" in train_over:
+            raise ValueError("give either --full or --steps, not both")
+        train_over["steps"] = presets.get(train_over.get("experiment", presets.DEFAULT_EXPERIMENT)).full_steps
+    config = TrainConfig(**train_over)
+    return dataclasses.replace(config, agent=dataclasses.replace(AgentConfig(), **agent_over)) if agent_over else config
+
+
+def _cmd_train(args: argparse.Namespace, agent_fields, train_fields) -> int:
+    from iu.experiments.cliargs import overrides
+    from iu.experiments.train import load_run_config, train
+
+    if args.resume:
+        config = load_run_config(args.resume)
+        changed = overrides(args, train_fields)
+        allowed = {"steps"}
+        if set(changed) - allowed or overrides(args, agent_fields):
+            raise ValueError("with --resume only --steps (or --full) may be given; the rest is the run's own config")
+        if args.full:
+            from iu.experiments import presets
+
+            changed["steps"] = presets.get(config.experiment).full_steps
+        config = dataclasses.replace(config, out=str(args.resume), **changed)
+        run_dir = train(config, resume=True, progress=not args.quiet)
+    else:
+        run_dir = train(_train_config(args, agent_fields, train_fields), progress=not args.quiet)
+    print(f"run folder: {run_dir}  (metrics.jsonl, config.json, tb/, checkpoint.pt)")
+    print(f"next: iu eval {run_dir}   |   tensorboard --logdir {run_dir}/tb")
+    return 0
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from iu.experiments.evaluate import Evaluator
+    from iu.experiments.run import load_run
+
+    run = load_run(args.run)
+    evaluator = Evaluator(run.make_env, len(run.task_names), run.intentional_index,
+                          args.episodes, args.intentional_episodes)
+    result = evaluator.run(run.learner.act, seed=args.seed)
+    if args.json:
+        rows = [
+            {"task": name, "test_reward": float(r), "success": float(s), "episodes": int(n),
+             "intentional": i == run.intentional_index}
+            for i, (name, r, s, n) in enumerate(zip(run.task_names, result.reward, result.success, result.episodes))
+        ]
+        print(json.dumps({"run": str(run.path), "step": run.step, "heads": rows}, indent=2))
+        return 0
+    width = max(len(n) for n in run.task_names) + 2
+    print(f"# {run.path}  step {run.step}  ({args.episodes} episodes a head, "
+          f"{args.intentional_episodes} for the intentional head, marked *)")
+    print(f"{'task':<{width}} {'test_reward':>11} {'success':>8}")
+    for i, (name, r, s) in enumerate(zip(run.task_names, result.reward, result.success)):
+        mark = "*" if i == run.intentional_index else ""
+        print(f"{name + mark:<{width}} {r:>11.3f} {s:>8.2f}")
+    return 0
+
+
+def _cmd_video(args: argparse.Namespace) -> int:
+    from iu.experiments.run import load_run
+    from iu.experiments.video import write_strip, write_video
+
+    run = load_run(args.run)
+    task = args.task or run.task_names[run.intentional_index]
+    stem = Path(args.run) / ("video-" + "".join(c if c.isalnum() else "_" for c in task).strip("_"))
+    if args.strip:
+        out = write_strip(run, task, args.out or stem.with_suffix(".png"), seed=args.seed)
+    else:
+        out = write_video(run, task, args.out or stem.with_suffix(".mp4"), seed=args.seed, camera=args.camera)
+    print(out)
+    return 0
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, list[str], list[str]]:
+    from iu.agent import AgentConfig
+    from iu.experiments.cliargs import add_dataclass_flags
+    from iu.experiments.train import TrainConfig
+
+    parser = argparse.ArgumentParser(
+        prog="iu",
+        description="The Intentional Unintentional agent: multi-head DDPG in a MuJoCo playroom.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("tasks", help="print a task suite, one canonical task a line")
+    p.add_argument("--blocks", type=int, default=2, help="number of blocks (default 2)")
+    p.add_argument("--pad", action="store_true", help="the scene has a goal pad")
+    p.add_argument("--kind", default="full", help="suite kind: full, pairs, near-far, pad (default full)")
+
+    p = sub.add_parser(
+        "train", help="train an IU agent (default: fig3-left, 18 tasks, a short run)",
+        description="Train an IU agent on one of the paper's experiments. Every hyperparameter of "
+        "the agent can be overridden by its flag.",
+    )
+    p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
+    p.add_argument("--full", action="store_true", help="train for the preset's full budget (1M steps)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    train_fields = add_dataclass_flags(p.add_argument_group("run"), TrainConfig)
+    agent_fields = add_dataclass_flags(p.add_argument_group("agent hyperparameters"), AgentConfig)
+
+    p = sub.add_parser("eval", help="test every head of a run greedily and print a table")
+    p.add_argument("run", metavar="DIR", help="run folder written by iu train")
+    p.add_argument("--episodes", type=int, default=10, help="test episodes per head (default 10)")
+    p.add_argument("--intentional-episodes", type=int, default=50,
+                   help="test episodes of the intentional head (default 50)")
+    p.add_argument("--seed", type=int, default=12345, help="seed of the test scenes")
+    p.add_argument("--json", action="store_true", help="machine-readable output")
+
+    p = sub.add_parser("video", help="an MP4 (or --strip, a PNG film strip) of one head acting")
+    p.add_argument("run", metavar="DIR", help="run folder written by iu train")
+    p.add_argument("--task", help="the head's task text (default: the intentional task)")
+    p.add_argument("--strip", action="store_true", help="write a film strip with xy trajectories instead")
+    p.add_argument("--out", help="output file (default: in the run folder)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the scene")
+    p.add_argument("--camera", default="angled", choices=["top", "angled"], help="camera of the video")
+    return parser, agent_fields, train_fields
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser, agent_fields, train_fields = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    try:
+        if args.command == "tasks":
+            return _cmd_tasks(args)
+        if args.command == "train":
+            return _cmd_train(args, agent_fields, train_fields)
+        if args.command == "eval":
+            return _cmd_eval(args)
+        if args.command == "video":
+            return _cmd_video(args)
+    except ValueError as exc:
+        print(f"iu {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"iu {args.command}: interrupted (the last checkpoint is kept; continue with --resume)",
+              file=sys.stderr)
+        return 130
+    parser.error(f"unknown command {args.command}")
+    return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

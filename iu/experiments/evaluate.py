@@ -1,0 +1,82 @@
+"""Greedy test episodes for every head, run side by side.
+
+Each head acts on its own task in its own episodes. All heads' episodes form one batch of
+environments stepped together, with one batched actor forward per control step, so evaluating
+43 heads costs about one rollout's worth of network calls, not 43 x M.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+
+@dataclass
+class EvalResult:
+    """Per head: mean per-step reward of its own task and success rate at the last step."""
+
+    task_names: list[str]
+    reward: np.ndarray
+    success: np.ndarray
+    episodes: np.ndarray
+
+    def as_dict(self) -> dict:
+        return {
+            "test_reward": [float(x) for x in self.reward],
+            "test_success": [float(x) for x in self.success],
+            "test_episodes": [int(x) for x in self.episodes],
+        }
+
+
+class Evaluator:
+    """Holds a pool of environments and runs every head's test episodes in one batch.
+
+    `make_env()` builds one unwrapped `PlayroomEnv` with the run's task list. The pool is built
+    once and reused across evaluations.
+    """
+
+    def __init__(
+        self,
+        make_env: Callable[[], object],
+        num_heads: int,
+        intentional: int,
+        episodes: int = 10,
+        intentional_episodes: int = 50,
+        heads: Sequence[int] | None = None,
+    ):
+        if episodes < 1 or intentional_episodes < 1:
+            raise ValueError("test episodes per head must be at least 1")
+        heads = list(range(num_heads)) if heads is None else list(heads)
+        counts = {h: (intentional_episodes if h == intentional else episodes) for h in heads}
+        # Slots sorted by head, so that a grouped actor sees contiguous rows per head.
+        self.slot_heads = np.array([h for h in heads for _ in range(counts[h])], dtype=np.int64)
+        self.heads = heads
+        self.num_heads = num_heads
+        self.envs = [make_env() for _ in range(len(self.slot_heads))]
+        self.episode_steps = self.envs[0].config.episode_steps
+        self.task_names = list(self.envs[0].task_names)
+
+    def run(self, act: Callable[[np.ndarray, np.ndarray], np.ndarray], seed: int) -> EvalResult:
+        """Run one greedy episode in every slot; `act(obs[N], heads[N]) -> actions[N]`."""
+        seeds = np.random.SeedSequence(seed).generate_state(len(self.envs))
+        obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(self.envs, seeds)])
+        total = np.zeros(len(self.envs))
+        last = np.zeros(len(self.envs))
+        for _ in range(self.episode_steps):
+            actions = act(obs, self.slot_heads)
+            for i, env in enumerate(self.envs):
+                obs[i], _, _, _, info = env.step(actions[i])
+                last[i] = info["rewards"][self.slot_heads[i]]
+            total += last
+        per_step = total / self.episode_steps
+        reward = np.full(self.num_heads, np.nan)
+        success = np.full(self.num_heads, np.nan)
+        episodes = np.zeros(self.num_heads, dtype=np.int64)
+        for h in self.heads:
+            mask = self.slot_heads == h
+            reward[h] = per_step[mask].mean()
+            success[h] = (last[mask] > 0).mean()
+            episodes[h] = mask.sum()
+        return EvalResult(self.task_names, reward, success, episodes)

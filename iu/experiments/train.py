@@ -1,0 +1,339 @@
+"""The training loop: one behaviour stream, every head learned from it.
+
+Reads top to bottom: build the scene and the agent, then per environment step act with the
+behaviour head plus Ornstein-Uhlenbeck noise, store the transition with its whole reward vector,
+update all heads from a replayed minibatch, and every `eval_every` steps test every head greedily,
+log, and checkpoint (always at an episode boundary, so a resumed run continues exactly).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from iu.agent import AgentConfig, Learner, OrnsteinUhlenbeck, ReplayBuffer, make_schedule
+from iu.experiments import presets
+from iu.experiments.checkpoint import (
+    CHECKPOINT_NAME,
+    load_checkpoint,
+    read_json,
+    save_checkpoint,
+    write_json,
+)
+from iu.experiments.evaluate import Evaluator
+
+CONFIG_NAME = "config.json"
+METRICS_NAME = "metrics.jsonl"
+PROGRESS_NAME = "progress.json"
+PROGRESS_EVERY = 1_000  # steps between progress.json updates (read by `iu sweep`)
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run needs; written to the run folder as config.json, enough to rerun it."""
+
+    experiment: str = presets.DEFAULT_EXPERIMENT
+    """Preset from SPEC section 4: fig3-left, fig3-right, fig5-left, fig5-right."""
+    tasks: int | None = None
+    """Task count of the preset's stream (1 = DDPG); default the preset's largest."""
+    task_list: str | None = None
+    """Tasks separated by ';' that replace the preset's stream (the scene stays the preset's)."""
+    intentional: str | None = None
+    """Intentional task (default: the preset's, or the first of --task-list)."""
+    seed: int = 0
+    """Seed of the networks, the replay sampling, the noise and the scenes."""
+    steps: int = 20_000
+    """Environment steps to train for (a short run; --full uses the preset's full budget)."""
+    out: str | None = None
+    """Run folder; default runs/<experiment>-k<tasks>-s<seed>."""
+    eval_every: int = 5_000
+    """Environment steps between evaluations and checkpoints (a multiple of the episode length)."""
+    eval_episodes: int = 10
+    """Greedy test episodes per unintentional head at each evaluation."""
+    eval_episodes_intentional: int = 50
+    """Greedy test episodes of the intentional head at each evaluation."""
+    schedule: str = "fixed"
+    """Behaviour schedule: fixed, random-episode, switch-on-success, uniform, adaptive."""
+    save_replay: bool = True
+    """Keep the replay buffer in checkpoints (needed for an exact resume; large for long runs)."""
+    threads: int = 2
+    """Torch CPU threads (0 leaves torch's default)."""
+    scale: float | None = None
+    """Arena scale override (default: the preset's)."""
+    agent: AgentConfig = field(default_factory=AgentConfig)
+    """Agent hyperparameters (SPEC section 3)."""
+
+    def validate(self, episode_steps: int) -> None:
+        experiment = presets.get(self.experiment)
+        if self.task_list is not None:
+            if self.tasks != len(self.stream()):
+                raise ValueError(f"--tasks {self.tasks} disagrees with the {len(self.stream())} tasks of --task-list")
+        elif self.tasks is not None and self.tasks not in experiment.streams:
+            raise ValueError(
+                f"experiment {self.experiment!r} compares {experiment.task_counts} tasks, not {self.tasks}"
+            )
+        if self.steps < 1:
+            raise ValueError(f"steps must be positive, got {self.steps}")
+        if self.eval_every < 1 or self.eval_every % episode_steps:
+            raise ValueError(
+                f"eval_every must be a positive multiple of the episode length ({episode_steps}), "
+                f"got {self.eval_every}"
+            )
+        if self.eval_episodes < 1 or self.eval_episodes_intentional < 1:
+            raise ValueError("eval_episodes and eval_episodes_intentional must be at least 1")
+        if self.threads < 0:
+            raise ValueError(f"threads must be >= 0, got {self.threads}")
+        if self.scale is not None and self.scale <= 0:
+            raise ValueError(f"scale must be positive, got {self.scale}")
+
+    def resolved(self) -> "TrainConfig":
+        """A copy with the defaults that depend on the preset filled in."""
+        experiment = presets.get(self.experiment)
+        if self.task_list is not None:
+            tasks = self.tasks if self.tasks is not None else len(self.stream())
+            intentional = self.intentional or self.stream()[0]
+        else:
+            tasks = self.tasks if self.tasks is not None else experiment.task_counts[-1]
+            intentional = self.intentional or experiment.intentional
+        out = self.out or f"runs/{self.experiment}-k{tasks}-s{self.seed}"
+        scale = self.scale if self.scale is not None else experiment.scale
+        return dataclasses.replace(self, tasks=tasks, out=out, scale=scale, intentional=intentional)
+
+    def stream(self) -> list[str]:
+        """The task strings of this run's stream, in order."""
+        if self.task_list is not None:
+            names = [t.strip() for t in self.task_list.split(";") if t.strip()]
+            if not names:
+                raise ValueError("--task-list names no task")
+            return names
+        return presets.get(self.experiment).tasks(self.tasks)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "TrainConfig":
+        data = dict(data)
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"unknown config fields: {', '.join(sorted(unknown))}")
+        agent = AgentConfig(**data.pop("agent", {}))
+        return cls(agent=agent, **data)
+
+
+def make_env_factory(config: TrainConfig):
+    """A function that builds one unwrapped playroom for this run (training and test episodes)."""
+    from iu.playroom import PlayroomEnv
+
+    experiment = presets.get(config.experiment)
+    task_list = config.stream()
+
+    def make_env() -> PlayroomEnv:
+        return PlayroomEnv(
+            blocks=experiment.blocks,
+            pad=experiment.pad,
+            scale=config.scale,
+            tasks=task_list,
+            intentional=config.intentional,
+        )
+
+    return make_env
+
+
+RUN_FACTS = ("task_names", "intentional_index")  # written beside the config, derived from it
+
+
+def load_run_config(run_dir: str | Path) -> TrainConfig:
+    """The TrainConfig of a run folder (its config.json, less the facts derived from it)."""
+    path = Path(run_dir) / CONFIG_NAME
+    if not path.is_file():
+        raise ValueError(f"{run_dir} is not a run folder (no {CONFIG_NAME})")
+    raw = read_json(path)
+    return TrainConfig.from_dict({k: v for k, v in raw.items() if k not in RUN_FACTS})
+
+
+def _read_metrics(path: Path, up_to_step: int) -> list[dict]:
+    if not path.exists():
+        return []
+    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [row for row in rows if row["step"] <= up_to_step]
+
+
+def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -> Path:
+    """Train (or, with `resume`, continue) the run that `config` describes; returns its folder."""
+    config = config.resolved()
+    make_env = make_env_factory(config)
+    env = make_env()
+    episode_steps = env.config.episode_steps
+    config.validate(episode_steps)
+    run_dir = Path(config.out)
+    ckpt_path = run_dir / CHECKPOINT_NAME
+    if not resume and run_dir.exists() and any(run_dir.iterdir()):
+        raise ValueError(f"run folder {run_dir} is not empty; continue it with --resume {run_dir}")
+    if resume and not ckpt_path.exists() and (run_dir / METRICS_NAME).exists():
+        raise ValueError(f"{run_dir} has metrics but no checkpoint to resume from")
+
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    num_heads = len(env.task_names)
+    intentional = env.intentional_index
+    obs_dim = env.observation_space.shape[0]
+    action_dim = env.action_space.shape[0]
+    agent_cfg = config.agent
+
+    learner = Learner(agent_cfg, obs_dim, action_dim, num_heads, seed=config.seed)
+    # Preallocated at full size; its pages are only touched as it fills.
+    replay = ReplayBuffer(
+        agent_cfg.replay_size, obs_dim, action_dim, num_heads, seed=config.seed, device=agent_cfg.device,
+    )
+    noise = OrnsteinUhlenbeck(action_dim, agent_cfg.ou_theta, agent_cfg.ou_sigma,
+                              rng=np.random.default_rng([config.seed, 7]))
+    schedule = make_schedule(config.schedule, num_heads, intentional, np.random.default_rng([config.seed, 8]))
+    evaluator = Evaluator(
+        make_env, num_heads, intentional, config.eval_episodes, config.eval_episodes_intentional
+    )
+
+    # --- state that a checkpoint carries -----------------------------------------------------
+    step, evaluations, wall_offset = 0, 0, 0.0
+    env.reset(seed=config.seed)  # seeds the scene generator; episodes start at the loop's top
+    if resume and ckpt_path.exists():
+        ckpt = load_checkpoint(ckpt_path)
+        learner.load_state_dict(ckpt["learner"])
+        if ckpt.get("replay") is not None:
+            replay.load_state_dict(ckpt["replay"])
+        noise.load_state_dict(ckpt["noise"])
+        schedule.load_state_dict(ckpt["schedule"])
+        env.np_random.bit_generator.state = ckpt["env_rng"]
+        step, evaluations, wall_offset = ckpt["step"], ckpt["evaluations"], ckpt["wall_s"]
+        metrics_rows = _read_metrics(run_dir / METRICS_NAME, step)
+    else:
+        metrics_rows = []
+    run_dir.mkdir(parents=True, exist_ok=True)
+    write_json(run_dir / CONFIG_NAME, {**config.to_dict(), "task_names": env.task_names,
+                                       "intentional_index": intentional})
+    # Rewrite the metrics table so it holds exactly the rows up to the checkpoint.
+    metrics_file = run_dir / METRICS_NAME
+    metrics_file.write_text("".join(json.dumps(r) + "\n" for r in metrics_rows))
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(run_dir / "tb"), purge_step=step if step else None)
+    bar = _progress(progress, config.steps, step)
+    last_test = metrics_rows[-1]["test_reward"][intentional] if metrics_rows else float("nan")
+    episode_t = 0
+    train_reward_sum, train_steps = 0.0, 0
+    losses: dict[str, float] = {}
+    loss_count = 0
+    start = time.perf_counter()
+
+    def evaluate_log_checkpoint() -> float:
+        """Test every head, append a metrics row, and checkpoint at an episode boundary."""
+        nonlocal evaluations, train_reward_sum, train_steps, losses, loss_count
+        evaluations += 1
+        result = evaluator.run(learner.act, seed=_eval_seed(config.seed, evaluations))
+        wall = wall_offset + time.perf_counter() - start
+        row = {
+            "step": step,
+            "wall_s": round(wall, 3),
+            "train_reward": train_reward_sum / train_steps if train_steps else None,
+            **{k: float(v) / loss_count for k, v in losses.items()},
+            **result.as_dict(),
+        }
+        metrics_rows.append(row)
+        with metrics_file.open("a") as handle:
+            handle.write(json.dumps(row) + "\n")
+        _log_tensorboard(writer, row, env.task_names, intentional)
+        train_reward_sum, train_steps, losses, loss_count = 0.0, 0, {}, 0
+        if episode_t == 0:  # at an episode boundary: a resume continues exactly from here
+            save_checkpoint(ckpt_path, {
+                "step": step,
+                "evaluations": evaluations,
+                "wall_s": wall,
+                "learner": learner.state_dict(),
+                "replay": replay.state_dict() if config.save_replay else None,
+                "noise": noise.state_dict(),
+                "schedule": schedule.state_dict(),
+                "env_rng": env.np_random.bit_generator.state,
+            })
+        return row["test_reward"][intentional]
+
+    if step == 0:  # the initial level of every head, before any learning
+        last_test = evaluate_log_checkpoint()
+    while step < config.steps:
+        if episode_t == 0:
+            obs, _ = env.reset()
+            noise.reset()
+            head = schedule.start_episode(obs, learner)
+        # Act: the behaviour head's greedy action plus temporally correlated noise.
+        action = learner.act(obs[None], np.array([head]))[0] + noise.sample()
+        action = np.clip(action, -1.0, 1.0).astype(np.float32)
+        next_obs, _, _, _, info = env.step(action)
+        rewards = info["rewards"]
+        episode_t += 1
+        step += 1
+        # The time limit truncates; it is not a terminal state, so the target bootstraps.
+        replay.add(obs, action, rewards, next_obs, False)
+        train_reward_sum += float(rewards[intentional])
+        train_steps += 1
+        head = schedule.step(rewards)
+        obs = next_obs
+        if episode_t == episode_steps:
+            episode_t = 0
+
+        # Learn: every head from the same replayed minibatch (paper eq. 2-4).
+        if len(replay) >= max(agent_cfg.warmup, agent_cfg.batch_size):
+            for _ in range(agent_cfg.updates_per_step):
+                out = learner.update(replay.sample(agent_cfg.batch_size))
+                for key, value in out.items():
+                    losses[key] = losses.get(key, 0.0) + value
+                loss_count += 1
+
+        if step % config.eval_every == 0 or step == config.steps:
+            last_test = evaluate_log_checkpoint()
+        if step % PROGRESS_EVERY == 0 or step == config.steps:
+            write_json(run_dir / PROGRESS_NAME, {"step": step, "steps": config.steps,
+                                                 "test_reward": None if last_test != last_test else last_test})
+        if bar is not None:
+            bar.update(1)
+            if step % 200 == 0:
+                bar.set_postfix_str(f"test reward {last_test:.3f} (intentional)", refresh=False)
+    if bar is not None:
+        bar.close()
+    writer.close()
+    return run_dir
+
+
+def _eval_seed(seed: int, evaluation: int) -> int:
+    """Fresh scene seeds per evaluation, disjoint from the training stream's."""
+    return int(np.random.SeedSequence([seed, 1_000_003, evaluation]).generate_state(1)[0])
+
+
+def _progress(enabled: bool, total: int, initial: int):
+    if not enabled:
+        return None
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, smoothing=0.05)
+
+
+def _log_tensorboard(writer, row: dict, task_names: list[str], intentional: int) -> None:
+    step = row["step"]
+    writer.add_scalar("test/intentional_reward", row["test_reward"][intentional], step)
+    writer.add_scalar("test/intentional_success", row["test_success"][intentional], step)
+    if row["train_reward"] is not None:
+        writer.add_scalar("train/intentional_reward", row["train_reward"], step)
+    for key in ("critic_loss", "actor_loss"):
+        if key in row:
+            writer.add_scalar(f"loss/{key}", row[key], step)
+    for name, reward, success in zip(task_names, row["test_reward"], row["test_success"]):
+        writer.add_scalar(f"test_reward/{name}", reward, step)
+        writer.add_scalar(f"test_success/{name}", success, step)
+    writer.flush()

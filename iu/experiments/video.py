@@ -1,0 +1,101 @@
+"""Videos and film strips of one head acting greedily (the paper's figure 6)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from iu.experiments.run import LoadedRun
+
+# Colours of the trajectories, matched to the blocks' names.
+_LINE_COLOURS = {"fist": "black", "pad": "orange"}
+
+
+def rollout(run: LoadedRun, head: int, seed: int, camera: str = "top", render: bool = True):
+    """One greedy episode of `head`: its frames, the xy trajectory of every object, its rewards."""
+    env = run.make_env()
+    env.render_mode = "rgb_array"
+    obs, _ = env.reset(seed=seed)
+    frames, rewards = [], []
+    positions = {name: [xy.copy()] for name, xy in env.positions().items()}
+    if render:
+        frames.append(env.render_camera(camera))
+    for _ in range(env.config.episode_steps):
+        action = run.learner.act(obs[None], np.array([head]))[0]
+        obs, _, _, _, info = env.step(action)
+        rewards.append(float(info["rewards"][head]))
+        for name, xy in env.positions().items():
+            positions[name].append(xy.copy())
+        if render:
+            frames.append(env.render_camera(camera))
+    env.close()
+    return frames, {k: np.array(v) for k, v in positions.items()}, np.array(rewards), env
+
+
+def write_video(run: LoadedRun, task: str, out: str | Path, seed: int = 0, camera: str = "angled",
+                fps: int | None = None) -> Path:
+    """An MP4 of the head of `task` acting greedily for one episode."""
+    import imageio.v2 as imageio
+
+    head = run.head_index(task)
+    frames, _, rewards, env = rollout(run, head, seed, camera)
+    out = _checked_out(out, ".mp4")
+    fps = fps or int(round(1.0 / env.config.control_dt))
+    tmp = out.with_name(f".{out.stem}.partial.mp4")
+    with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8) as writer:
+        for frame in frames:
+            writer.append_data(frame)
+    tmp.replace(out)
+    return out
+
+
+def write_strip(run: LoadedRun, task: str, out: str | Path, seed: int = 0, frames_shown: int = 8,
+                camera: str = "top") -> Path:
+    """A PNG film strip of the episode with the xy trajectories of fist and blocks under it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    head = run.head_index(task)
+    frames, positions, rewards, env = rollout(run, head, seed, camera)
+    out = _checked_out(out, ".png")
+    picks = np.linspace(0, len(frames) - 1, frames_shown).round().astype(int)
+    fig = plt.figure(figsize=(2.0 * frames_shown, 5.2))
+    grid = fig.add_gridspec(2, frames_shown, height_ratios=[1, 1.4])
+    for col, index in enumerate(picks):
+        ax = fig.add_subplot(grid[0, col])
+        ax.imshow(frames[index])
+        ax.set_title(f"t = {index * env.config.control_dt:.1f} s", fontsize=8)
+        ax.axis("off")
+    ax = fig.add_subplot(grid[1, frames_shown // 4: frames_shown - frames_shown // 4])
+    half = env.config.arena_side / 2
+    for name, xy in positions.items():
+        colour = _LINE_COLOURS.get(name, name)
+        if name == "pad":
+            ax.add_patch(plt.Circle(xy[0], env.config.pad_radius, color=colour, alpha=0.35))
+            continue
+        ax.plot(xy[:, 0], xy[:, 1], color=colour, lw=1.5, label=name)
+        ax.plot(*xy[0], "o", color=colour, ms=4)
+        ax.plot(*xy[-1], "s", color=colour, ms=5)
+    ax.set_xlim(-half, half)
+    ax.set_ylim(-half, half)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m, east)")
+    ax.set_ylabel("y (m, north)")
+    ax.legend(fontsize=7, loc="lower left")
+    fig.suptitle(f"{run.task_names[head]}: mean reward {rewards.mean():.2f} (step {run.step})")
+    tmp = out.with_name(f".{out.stem}.partial.png")
+    fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
+    plt.close(fig)
+    tmp.replace(out)
+    return out
+
+
+def _checked_out(out: str | Path, suffix: str) -> Path:
+    out = Path(out)
+    if out.suffix.lower() != suffix:
+        raise ValueError(f"output file {out} should end in {suffix}")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return out

@@ -1,0 +1,126 @@
+"""The `iu` command line: its commands, its outputs, and its errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from iu.cli import main
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "iu.cli", *args], capture_output=True, text=True)
+
+
+def test_tasks_prints_the_suites(capsys):
+    assert main(["tasks", "--blocks", "3", "--pad"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 43
+    assert lines[0] == "north(fist, red)" and lines[-1] == "gather_to_pad"
+    assert main(["tasks", "--blocks", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 18 and lines[-1] == "far(red, blue)"
+
+
+@pytest.mark.parametrize("command", [[], ["train"], ["eval"], ["video"], ["tasks"]])
+def test_every_command_has_help(command):
+    result = run_cli(*command, "--help")
+    assert result.returncode == 0, result.stderr
+    assert "usage: iu" in result.stdout
+
+
+def test_train_help_lists_hyperparameters():
+    out = run_cli("train", "--help").stdout
+    for flag in ("--experiment", "--tasks", "--seed", "--steps", "--out", "--resume", "--critic-l2", "--tau"):
+        assert flag in out
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["train", "--tasks", "5"], "compares|choose one of"),
+        (["train", "--experiment", "fig9"], "unknown experiment"),
+        (["train", "--tau", "-1"], "tau"),
+        (["train", "--steps", "10", "--full"], "either --full or --steps"),
+        (["eval", "no/such/run"], "not a run folder"),
+        (["tasks", "--blocks", "2", "--kind", "triples"], "kind"),
+    ],
+)
+def test_bad_arguments_give_one_clear_line(args, message, tmp_path):
+    result = run_cli(*args, "--out", str(tmp_path / "run")) if args[0] == "train" else run_cli(*args)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1, result.stderr
+    assert lines[0].startswith(f"iu {args[0]}: error:")
+    import re
+
+    assert re.search(message, lines[0]), lines[0]
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "run").exists()
+
+
+def test_argparse_errors_are_one_usage_line():
+    result = run_cli("train", "--seed", "abc")
+    assert result.returncode == 2 and "invalid int value" in result.stderr
+
+
+@pytest.fixture(scope="module")
+def trained_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "run"
+    code = main([
+        "train", "--tasks", "6", "--steps", "400", "--eval-every", "200", "--eval-episodes", "1",
+        "--eval-episodes-intentional", "1", "--warmup", "100", "--replay-size", "1000",
+        "--out", str(out), "--quiet",
+    ])
+    assert code == 0
+    return out
+
+
+def test_eval_prints_one_row_per_head_in_column_order(trained_run, capsys):
+    assert main(["eval", str(trained_run), "--episodes", "1", "--intentional-episodes", "2"]) == 0
+    lines = [l for l in capsys.readouterr().out.splitlines() if not l.startswith("#")]
+    header, rows = lines[0].split(), lines[1:]
+    assert header == ["task", "test_reward", "success"]
+    assert len(rows) == 6
+    names = json.loads((trained_run / "config.json").read_text())["task_names"]
+    for name, row in zip(names, rows):
+        assert row.startswith(name)
+        reward, success = map(float, row[len(name):].strip("* ").split())
+        assert 0.0 <= reward <= 1.0 and 0.0 <= success <= 1.0
+
+
+def test_eval_json(trained_run, capsys):
+    assert main(["eval", str(trained_run), "--episodes", "1", "--intentional-episodes", "1", "--json"]) == 0
+    data = json.loads(capsys.readouterr().out)
+    assert data["step"] == 400 and len(data["heads"]) == 6
+    assert sum(h["intentional"] for h in data["heads"]) == 1
+
+
+def test_resume_extends_a_run(trained_run, capsys):
+    assert main(["train", "--resume", str(trained_run), "--steps", "600", "--quiet"]) == 0
+    rows = [json.loads(l) for l in (trained_run / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [0, 200, 400, 600]
+    result = run_cli("train", "--resume", str(trained_run), "--seed", "3")
+    assert result.returncode == 2 and "only --steps" in result.stderr
+
+
+def test_video_and_strip(trained_run, tmp_path):
+    import imageio.v3 as iio
+
+    mp4 = tmp_path / "v.mp4"
+    assert main(["video", str(trained_run), "--task", "near(red,blue)", "--out", str(mp4)]) == 0
+    frames = iio.imread(mp4)
+    assert frames.shape[0] == 201 and frames.shape[-1] == 3 and frames.std() > 1
+    png = tmp_path / "s.png"
+    assert main(["video", str(trained_run), "--task", "far(fist, red)", "--strip", "--out", str(png)]) == 0
+    image = iio.imread(png)
+    assert image.ndim == 3 and image.shape[1] > image.shape[0] and image.std() > 1
+
+
+def test_video_of_an_unknown_task_is_a_clear_error(trained_run, capsys):
+    assert main(["video", str(trained_run), "--task", "near(fist, green)"]) == 2
+    err = capsys.readouterr().err
+    assert "not one of this run's 6 tasks" in err or "green" in err

@@ -1,0 +1,129 @@
+"""The training loop: determinism, resume, outputs, and its errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from iu.agent import AgentConfig
+from iu.experiments.run import load_run, read_metrics
+from iu.experiments.train import TrainConfig, train
+
+
+def tiny(out: Path, **kw) -> TrainConfig:
+    """A run of a few episodes: small enough for a unit test, long enough to update the agent."""
+    base = dict(
+        experiment="fig3-left", tasks=6, steps=800, out=str(out), eval_every=400, eval_episodes=1,
+        eval_episodes_intentional=2, threads=1, agent=AgentConfig(warmup=100, replay_size=5_000),
+    )
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def comparable(rows: list[dict]) -> list[dict]:
+    """Metrics rows without the wall-clock column, which no two runs share."""
+    return [{k: v for k, v in row.items() if k != "wall_s"} for row in rows]
+
+
+def test_run_folder_holds_config_metrics_tensorboard_and_checkpoint(tmp_path):
+    run = train(tiny(tmp_path / "run"), progress=False)
+    assert {"config.json", "metrics.jsonl", "checkpoint.pt", "progress.json", "tb"} <= {p.name for p in run.iterdir()}
+    config = json.loads((run / "config.json").read_text())
+    assert config["task_names"][config["intentional_index"]] == "near(red, blue)"
+    assert len(config["task_names"]) == 6
+    rows = read_metrics(run)
+    assert [r["step"] for r in rows] == [0, 400, 800]  # an initial evaluation, then every 400
+    for row in rows:
+        assert len(row["test_reward"]) == len(row["test_success"]) == 6
+        assert all(0.0 <= r <= 1.0 for r in row["test_reward"])
+    assert rows[0]["test_episodes"][config["intentional_index"]] == 2
+    assert "critic_loss" in rows[1] and "actor_loss" in rows[1]
+    assert any(p.name.startswith("events.") for p in (run / "tb").iterdir())
+    # The config file is enough to rebuild the run.
+    loaded = load_run(run)
+    assert loaded.step == 800 and loaded.task_names == config["task_names"]
+
+
+def test_same_seed_gives_bit_identical_metrics(tmp_path):
+    a = read_metrics(train(tiny(tmp_path / "a"), progress=False))
+    b = read_metrics(train(tiny(tmp_path / "b"), progress=False))
+    assert comparable(a) == comparable(b)
+    c = read_metrics(train(tiny(tmp_path / "c", seed=1), progress=False))
+    assert comparable(a) != comparable(c)
+
+
+def test_resume_equals_an_uninterrupted_run(tmp_path):
+    whole = read_metrics(train(tiny(tmp_path / "whole"), progress=False))
+    train(tiny(tmp_path / "split", steps=400), progress=False)
+    resumed = read_metrics(train(tiny(tmp_path / "split", steps=800), resume=True, progress=False))
+    assert comparable(resumed) == comparable(whole)
+
+
+def test_resume_after_a_crash_drops_rows_past_the_checkpoint(tmp_path, monkeypatch):
+    """A run killed between checkpoints continues from the last one and matches a whole run."""
+    whole = read_metrics(train(tiny(tmp_path / "whole"), progress=False))
+
+    import iu.experiments.train as train_module
+
+    calls = {"n": 0}
+    real_save = train_module.save_checkpoint
+
+    def save_then_crash(path, payload):
+        real_save(path, payload)
+        calls["n"] += 1
+        if payload["step"] == 400:
+            raise KeyboardInterrupt  # the process dies right after the step-400 checkpoint
+
+    monkeypatch.setattr(train_module, "save_checkpoint", save_then_crash)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny(tmp_path / "crash"), progress=False)
+    monkeypatch.setattr(train_module, "save_checkpoint", real_save)
+    # A metrics row for a step past the checkpoint (as if written before a later crash).
+    with (tmp_path / "crash" / "metrics.jsonl").open("a") as handle:
+        handle.write(json.dumps({"step": 600, "test_reward": [0.0] * 6}) + "\n")
+    resumed = read_metrics(train(tiny(tmp_path / "crash"), resume=True, progress=False))
+    assert comparable(resumed) == comparable(whole)
+
+
+def test_a_finished_run_resumes_to_nothing(tmp_path):
+    run = train(tiny(tmp_path / "run", steps=400), progress=False)
+    before = (run / "metrics.jsonl").read_text()
+    train(tiny(tmp_path / "run", steps=400), resume=True, progress=False)
+    assert (run / "metrics.jsonl").read_text() == before
+
+
+def test_a_non_empty_folder_is_not_overwritten(tmp_path):
+    (tmp_path / "run").mkdir()
+    (tmp_path / "run" / "notes.txt").write_text("mine")
+    with pytest.raises(ValueError, match="not empty"):
+        train(tiny(tmp_path / "run"), progress=False)
+    assert [p.name for p in (tmp_path / "run").iterdir()] == ["notes.txt"]
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (dict(tasks=5), "6, 18|1, 6, 18"),
+        (dict(experiment="fig9"), "unknown experiment"),
+        (dict(eval_every=300), "multiple of the episode length"),
+        (dict(steps=0), "steps must be positive"),
+        (dict(schedule="sometimes"), "schedule"),
+        (dict(task_list="near(red, purple"), "position"),
+    ],
+)
+def test_bad_configs_raise_clear_errors_and_write_nothing(tmp_path, change, message):
+    with pytest.raises(ValueError, match=message):
+        train(tiny(tmp_path / "run", **change), progress=False)
+    assert not (tmp_path / "run").exists()
+
+
+def test_a_custom_task_list_replaces_the_preset_stream(tmp_path):
+    run = train(
+        tiny(tmp_path / "run", tasks=None, task_list="near(fist, red); far(fist, blue)", steps=400),
+        progress=False,
+    )
+    config = json.loads((run / "config.json").read_text())
+    assert config["task_names"] == ["near(fist, red)", "far(fist, blue)"]
+    assert config["intentional_index"] == 0
