@@ -139,6 +139,11 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str], list[str]]:
     p.add_argument("--out", help="output file (default: in the run folder)")
     p.add_argument("--seed", type=int, default=0, help="seed of the scene")
     p.add_argument("--camera", default="angled", choices=["top", "angled"], help="camera of the video")
+
+    from iu.experiments import plots, sweep
+
+    sweep.add_parser(sub)
+    plots.add_parser(sub)
     return parser, agent_fields, train_fields
 
 
@@ -157,12 +162,20 @@ def main(argv: list[str] | None = None) -> int:
             return _cmd_eval(args)
         if args.command == "video":
             return _cmd_video(args)
+        if args.command == "sweep":
+            from iu.experiments import sweep
+
+            return sweep.main(args)
+        if args.command == "plot":
+            from iu.experiments import plots
+
+            return plots.main(args)
     except ValueError as exc:
         print(f"iu {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print(f"iu {args.command}: interrupted (the last checkpoint is kept; continue with --resume)",
-              file=sys.stderr)
+        again = "rerun the same command" if args.command == "sweep" else "continue with --resume"
+        print(f"iu {args.command}: interrupted (the last checkpoints are kept; {again})", file=sys.stderr)
         return 130
     parser.error(f"unknown command {args.command}")
     return 2

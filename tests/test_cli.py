@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 
@@ -25,15 +26,24 @@ def test_tasks_prints_the_suites(capsys):
     assert len(lines) == 18 and lines[-1] == "far(red, blue)"
 
 
-@pytest.mark.parametrize("command", [[], ["train"], ["eval"], ["video"], ["tasks"]])
-def test_every_command_has_help(command):
-    result = run_cli(*command, "--help")
+def test_the_installed_entry_point_runs():
+    result = run_cli("--help")
     assert result.returncode == 0, result.stderr
     assert "usage: iu" in result.stdout
 
 
-def test_train_help_lists_hyperparameters():
-    out = run_cli("train", "--help").stdout
+@pytest.mark.parametrize("command", [[], ["train"], ["eval"], ["video"], ["tasks"]])
+def test_every_command_has_help(command, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([*command, "--help"])
+    assert exit_info.value.code == 0
+    assert "usage: iu" in capsys.readouterr().out
+
+
+def test_train_help_lists_hyperparameters(capsys):
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    out = capsys.readouterr().out
     for flag in ("--experiment", "--tasks", "--seed", "--steps", "--out", "--resume", "--critic-l2", "--tau"):
         assert flag in out
 
@@ -49,20 +59,21 @@ def test_train_help_lists_hyperparameters():
         (["tasks", "--blocks", "2", "--kind", "triples"], "kind"),
     ],
 )
-def test_bad_arguments_give_one_clear_line(args, message, tmp_path):
-    result = run_cli(*args, "--out", str(tmp_path / "run")) if args[0] == "train" else run_cli(*args)
-    assert result.returncode == 2
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1, result.stderr
+def test_bad_arguments_give_one_clear_line(args, message, tmp_path, capsys):
+    code = main([*args, "--out", str(tmp_path / "run")] if args[0] == "train" else args)
+    assert code == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1, captured.err
     assert lines[0].startswith(f"iu {args[0]}: error:")
-    import re
-
     assert re.search(message, lines[0]), lines[0]
-    assert "Traceback" not in result.stderr
     assert not (tmp_path / "run").exists()
 
 
-def test_argparse_errors_are_one_usage_line():
+def test_errors_reach_the_shell_as_one_line_and_exit_2(tmp_path):
+    result = run_cli("train", "--experiment", "fig9", "--out", str(tmp_path / "run"))
+    assert result.returncode == 2
+    assert result.stderr.strip() == "iu train: error: unknown experiment 'fig9'; choose one of fig3-left, fig3-right, fig5-left, fig5-right"
     result = run_cli("train", "--seed", "abc")
     assert result.returncode == 2 and "invalid int value" in result.stderr
 
@@ -73,7 +84,7 @@ def trained_run(tmp_path_factory):
     code = main([
         "train", "--tasks", "6", "--steps", "400", "--eval-every", "200", "--eval-episodes", "1",
         "--eval-episodes-intentional", "1", "--warmup", "100", "--replay-size", "1000",
-        "--out", str(out), "--quiet",
+        "--out", str(out), "--quiet", "--threads", "1",
     ])
     assert code == 0
     return out
@@ -103,8 +114,8 @@ def test_resume_extends_a_run(trained_run, capsys):
     assert main(["train", "--resume", str(trained_run), "--steps", "600", "--quiet"]) == 0
     rows = [json.loads(l) for l in (trained_run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [0, 200, 400, 600]
-    result = run_cli("train", "--resume", str(trained_run), "--seed", "3")
-    assert result.returncode == 2 and "only --steps" in result.stderr
+    assert main(["train", "--resume", str(trained_run), "--seed", "3"]) == 2
+    assert "only --steps" in capsys.readouterr().err
 
 
 def test_video_and_strip(trained_run, tmp_path):

@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint, read_json
-from iu.experiments.train import CONFIG_NAME, METRICS_NAME, TrainConfig, load_run_config, make_env_factory
+from iu.experiments.train import CONFIG_NAME, METRICS_NAME, TrainConfig, load_run_config, make_env_factory, read_metrics_file
 
 
 @dataclass
@@ -55,7 +54,7 @@ def read_metrics(path: str | Path) -> list[dict]:
     file = Path(path) / METRICS_NAME
     if not file.is_file():
         raise ValueError(f"{path} has no {METRICS_NAME}")
-    return [json.loads(line) for line in file.read_text().splitlines() if line.strip()]
+    return read_metrics_file(file)
 
 
 def metrics_arrays(rows: list[dict]) -> dict[str, np.ndarray]:

@@ -28,9 +28,9 @@ from iu.experiments.checkpoint import (
     write_json,
 )
 from iu.experiments.evaluate import Evaluator
+from iu.experiments.metrics import METRICS_NAME, read_metrics_file
 
 CONFIG_NAME = "config.json"
-METRICS_NAME = "metrics.jsonl"
 PROGRESS_NAME = "progress.json"
 PROGRESS_EVERY = 1_000  # steps between progress.json updates (read by `iu sweep`)
 
@@ -161,10 +161,7 @@ def load_run_config(run_dir: str | Path) -> TrainConfig:
 
 
 def _read_metrics(path: Path, up_to_step: int) -> list[dict]:
-    if not path.exists():
-        return []
-    rows = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return [row for row in rows if row["step"] <= up_to_step]
+    return [row for row in read_metrics_file(path) if row["step"] <= up_to_step]
 
 
 def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -> Path:
@@ -178,7 +175,7 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     ckpt_path = run_dir / CHECKPOINT_NAME
     if not resume and run_dir.exists() and any(run_dir.iterdir()):
         raise ValueError(f"run folder {run_dir} is not empty; continue it with --resume {run_dir}")
-    if resume and not ckpt_path.exists() and (run_dir / METRICS_NAME).exists():
+    if resume and not ckpt_path.exists() and _read_metrics(run_dir / METRICS_NAME, config.steps):
         raise ValueError(f"{run_dir} has metrics but no checkpoint to resume from")
 
     if config.threads:

@@ -1,0 +1,471 @@
+"""Figures and a summary table of a sweep (the paper's figures 3-5) or of one run (figure 4).
+
+`plot_sweep(sweep_dir)` writes, into `<sweep_dir>/plots/` by default, each as PNG and PDF:
+
+- `intentional-<schedule>`: the intentional task's test reward against environment steps, one
+  curve per task count ("DDPG (1 task)", "IU, 6 tasks", ...), the mean over seeds with a band
+  from the minimum to the maximum seed (SPEC section 4, the paper's figures 3 and 5);
+- `schedules-k<K>`: when the sweep has several schedules, one curve per schedule at the largest
+  task count that every schedule has;
+- `heads-<run>`: every head's test reward of one run (figure 4), the intentional head in red,
+  with its first evaluation dotted (the "initial level" each head should improve on);
+- `summary.csv` and `summary.md`: per schedule and task count, the intentional task's final
+  test reward (mean, min, max over seeds), its success, the seeds and the steps reached.
+
+Runs of different lengths (an unfinished run) are aligned on their evaluation steps: at each
+step the mean, min and max are over the seeds that have reached it; the curve is solid where
+every seed has, dashed where some are missing, and the legend says from which step. The summary
+reports the last step that every seed of a group has reached ("common final step").
+
+Everything here reads only the run folders' config.json and metrics.jsonl (no torch), and every
+file is written atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from iu.experiments.metrics import METRICS_NAME, read_metrics_file
+
+CONFIG_NAME = "config.json"
+FORMATS = ("png", "pdf")
+SUMMARY_FIELDS = ["experiment", "schedule", "tasks", "label", "seeds", "step", "max_step",
+                  "reward_mean", "reward_min", "reward_max", "success_mean", "success_min",
+                  "success_max", "initial_reward_mean"]
+INTENTIONAL_COLOUR = "tab:red"
+
+
+@dataclass
+class RunData:
+    """One run folder's config and its evaluations (E rows, K heads)."""
+
+    path: Path
+    experiment: str
+    tasks: int
+    seed: int
+    schedule: str
+    steps: int
+    task_names: list[str]
+    intentional: int
+    step: np.ndarray  # (E,)
+    reward: np.ndarray  # (E, K)
+    success: np.ndarray  # (E, K)
+
+    @property
+    def name(self) -> str:
+        return self.path.name
+
+    @property
+    def intentional_task(self) -> str:
+        return self.task_names[self.intentional]
+
+
+def read_metrics_rows(run_dir: str | Path) -> list[dict]:
+    """metrics.jsonl's rows; a half-written last line of a live run is left out."""
+    return read_metrics_file(Path(run_dir) / METRICS_NAME)
+
+
+def load_run_data(run_dir: str | Path) -> RunData:
+    """A run folder's config.json and metrics.jsonl; ValueError if it is not a run folder."""
+    run_dir = Path(run_dir)
+    try:
+        config = json.loads((run_dir / CONFIG_NAME).read_text())
+    except OSError:
+        raise ValueError(f"{run_dir} is not a run folder (no {CONFIG_NAME})") from None
+    except ValueError as exc:
+        raise ValueError(f"{run_dir / CONFIG_NAME} is not valid JSON: {exc}") from None
+    rows = read_metrics_rows(run_dir)
+    k = len(config["task_names"])
+    return RunData(
+        path=run_dir,
+        experiment=config["experiment"],
+        tasks=int(config["tasks"]),
+        seed=int(config["seed"]),
+        schedule=config.get("schedule", "fixed"),
+        steps=int(config["steps"]),
+        task_names=list(config["task_names"]),
+        intentional=int(config["intentional_index"]),
+        step=np.array([r["step"] for r in rows], dtype=np.int64),
+        reward=np.array([r["test_reward"] for r in rows], dtype=float).reshape(len(rows), k),
+        success=np.array([r["test_success"] for r in rows], dtype=float).reshape(len(rows), k),
+    )
+
+
+def load_sweep(sweep_dir: str | Path) -> list[RunData]:
+    """Every run folder directly inside `sweep_dir` (those with a config.json), by name."""
+    sweep_dir = Path(sweep_dir)
+    if not sweep_dir.is_dir():
+        raise ValueError(f"{sweep_dir} is not a folder")
+    runs = [load_run_data(d) for d in sorted(sweep_dir.iterdir()) if (d / CONFIG_NAME).is_file()]
+    if not runs:
+        raise ValueError(f"{sweep_dir} holds no run folders (folders with a {CONFIG_NAME})")
+    return runs
+
+
+def curve_label(tasks: int) -> str:
+    """The paper's legend: "DDPG (1 task)" or "IU, K tasks"."""
+    return "DDPG (1 task)" if tasks == 1 else f"IU, {tasks} tasks"
+
+
+@dataclass
+class Curve:
+    """The intentional head's test reward of a group of seeds, aligned on evaluation steps."""
+
+    step: np.ndarray  # (S,) every step some seed has reached
+    mean: np.ndarray
+    low: np.ndarray
+    high: np.ndarray
+    count: np.ndarray  # seeds that have reached each step
+    seeds: int
+
+    @property
+    def partial_from(self) -> int | None:
+        """The first step that not every seed has reached (None if all have all steps)."""
+        missing = np.nonzero(self.count < self.seeds)[0]
+        return int(self.step[missing[0]]) if missing.size else None
+
+
+def aggregate(runs: list[RunData], *, head: int | None = None, field: str = "reward") -> Curve:
+    """Mean, min and max over `runs` (seeds) of one head's `field` at every evaluation step."""
+    runs = [r for r in runs if r.step.size]
+    steps = np.unique(np.concatenate([r.step for r in runs])) if runs else np.zeros(0, np.int64)
+    values = np.full((len(runs), steps.size), np.nan)
+    for i, run in enumerate(runs):
+        h = run.intentional if head is None else head
+        column = getattr(run, field)[:, h]
+        values[i, np.searchsorted(steps, run.step)] = column
+    count = np.sum(~np.isnan(values), axis=0)
+    # every step has at least one seed, so no all-NaN column reaches nanmean/nanmin/nanmax
+    mean = np.nanmean(values, axis=0) if runs else np.zeros(0)
+    low = np.nanmin(values, axis=0) if runs else np.zeros(0)
+    high = np.nanmax(values, axis=0) if runs else np.zeros(0)
+    return Curve(steps, mean, low, high, count, len(runs))
+
+
+def _group(runs: list[RunData]) -> dict[tuple[str, int], list[RunData]]:
+    groups: dict[tuple[str, int], list[RunData]] = {}
+    for run in sorted(runs, key=lambda r: (r.schedule, r.tasks, r.seed)):
+        groups.setdefault((run.schedule, run.tasks), []).append(run)
+    return groups
+
+
+def _schedules(runs: list[RunData]) -> list[str]:
+    seen: list[str] = []
+    for run in runs:
+        if run.schedule not in seen:
+            seen.append(run.schedule)
+    return sorted(seen, key=lambda s: (s != "fixed", s))
+
+
+# --- figures -----------------------------------------------------------------------------------
+
+
+def _figure(width: float, height: float):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width, height), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _steps_formatter():
+    from matplotlib.ticker import FuncFormatter
+
+    def fmt(x: float, _pos=None) -> str:
+        if x == 0:
+            return "0"
+        if abs(x) >= 1e6:
+            return f"{x / 1e6:g}M"
+        if abs(x) >= 1e3:
+            return f"{x / 1e3:g}k"
+        return f"{x:g}"
+
+    return FuncFormatter(fmt)
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _save(fig, out_dir: Path, stem: str) -> list[Path]:
+    paths = []
+    for fmt in FORMATS:
+        buf = io.BytesIO()
+        fig.savefig(buf, format=fmt, dpi=150, bbox_inches="tight", pad_inches=0.08)
+        path = out_dir / f"{stem}.{fmt}"
+        _atomic_write_bytes(path, buf.getvalue())
+        paths.append(path)
+    return paths
+
+
+def _draw_curve(ax, curve: Curve, label: str, colour) -> bool:
+    """Mean line (solid where every seed has the step, dashed where some do not) and the
+    min-max band; returns whether some seeds are missing at some steps."""
+    if not curve.step.size:
+        return False
+    partial = curve.partial_from
+    label += f", {curve.seeds} seed" + ("s" if curve.seeds != 1 else "")
+    if partial is not None:
+        fewer = int(curve.count[np.searchsorted(curve.step, partial)])
+        label += f" ({fewer} from step {_steps_formatter()(partial)})"
+    ax.fill_between(curve.step, curve.low, curve.high, color=colour, alpha=0.2, linewidth=0)
+    full = np.where(curve.count == curve.seeds, curve.mean, np.nan)
+    if partial is not None:
+        ax.plot(curve.step, curve.mean, color=colour, linestyle="--", linewidth=1.2)
+    ax.plot(curve.step, full, color=colour, linewidth=1.8, label=label,
+            marker="o" if curve.step.size == 1 or np.sum(curve.count == curve.seeds) == 1 else None,
+            markersize=3)
+    return partial is not None
+
+
+def _reward_ylim(ax) -> None:
+    """From 0 (or below, for negative rewards) to the data's top; flat data against [0, 1]."""
+    lo, hi = ax.dataLim.intervaly
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return
+    bottom = min(0.0, lo)
+    top = hi if hi > bottom else max(1.0, bottom + 1.0)
+    pad = 0.03 * (top - bottom)
+    ax.set_ylim(bottom - pad, top + pad)
+
+
+def _finish_axes(ax, any_partial: bool, fig) -> None:
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("test reward (mean per step)")
+    ax.xaxis.set_major_formatter(_steps_formatter())
+    _reward_ylim(ax)
+    ax.grid(True, alpha=0.3)
+    ax.legend(loc="best", fontsize=8, frameon=False)
+    note = "mean over seeds; band: min to max over seeds"
+    if any_partial:
+        note += "; dashed: not every seed has reached these steps (unfinished runs)"
+    fig.text(0.5, -0.01, note, ha="center", va="top", fontsize=7, color="0.35")
+
+
+def plot_intentional(runs: list[RunData], out_dir: Path, schedule: str) -> list[Path]:
+    """Figures 3/5: the intentional task's test reward, one curve per task count."""
+    groups = {k: v for k, v in _group(runs).items() if k[0] == schedule}
+    first = next(iter(groups.values()))[0]
+    fig = _figure(6.4, 4.2)
+    ax = fig.add_subplot()
+    any_partial = False
+    for i, ((_, tasks), group) in enumerate(sorted(groups.items(), key=lambda kv: kv[0][1])):
+        any_partial |= _draw_curve(ax, aggregate(group), curve_label(tasks), f"C{i}")
+    title = f"{first.experiment}: {first.intentional_task}"
+    if schedule != "fixed":
+        title += f" (schedule {schedule})"
+    ax.set_title(title)
+    _finish_axes(ax, any_partial, fig)
+    return _save(fig, out_dir, f"intentional-{schedule}")
+
+
+def plot_schedules(runs: list[RunData], out_dir: Path) -> list[Path]:
+    """Schedules compared at the largest task count that every schedule has (empty if < 2)."""
+    schedules = _schedules(runs)
+    if len(schedules) < 2:
+        return []
+    common = set.intersection(*({r.tasks for r in runs if r.schedule == s} for s in schedules))
+    if not common:
+        return []
+    tasks = max(common)
+    fig = _figure(6.4, 4.2)
+    ax = fig.add_subplot()
+    any_partial = False
+    for i, schedule in enumerate(schedules):
+        group = [r for r in runs if r.schedule == schedule and r.tasks == tasks]
+        any_partial |= _draw_curve(ax, aggregate(group), schedule, f"C{i}")
+    ax.set_title(f"{runs[0].experiment}: {runs[0].intentional_task}, "
+                 f"{curve_label(tasks)}: behaviour schedules")
+    _finish_axes(ax, any_partial, fig)
+    return _save(fig, out_dir, f"schedules-k{tasks}")
+
+
+def plot_heads(run: RunData, out_dir: Path) -> list[Path]:
+    """Figure 4: every head's test reward of one run in a grid of small panels."""
+    k = len(run.task_names)
+    cols = min(k, max(1, math.ceil(math.sqrt(k))))
+    rows = math.ceil(k / cols)
+    fig = _figure(max(4.0, 2.3 * cols), max(2.6, 1.75 * rows + 0.6))
+    axes = fig.subplots(rows, cols, sharex=True, squeeze=False)
+    for i in range(rows * cols):
+        ax = axes[i // cols][i % cols]
+        if i >= k:
+            ax.set_visible(False)
+            continue
+        intentional = i == run.intentional
+        colour = INTENTIONAL_COLOUR if intentional else "tab:blue"
+        if run.step.size:
+            ax.plot(run.step, run.reward[:, i], color=colour, linewidth=2.0 if intentional else 1.2,
+                    marker="o" if run.step.size == 1 else None, markersize=3)
+            ax.axhline(run.reward[0, i], color="0.5", linestyle=":", linewidth=0.8)
+            _reward_ylim(ax)
+        if i + cols >= k:  # the lowest panel of its column carries the step labels
+            ax.xaxis.set_tick_params(labelbottom=True)
+        ax.set_title(run.task_names[i] + (" (intentional)" if intentional else ""), fontsize=7,
+                     color=colour if intentional else "black",
+                     fontweight="bold" if intentional else "normal")
+        ax.tick_params(labelsize=6)
+        ax.xaxis.set_major_formatter(_steps_formatter())
+        ax.grid(True, alpha=0.3)
+        if intentional:
+            for spine in ax.spines.values():
+                spine.set_edgecolor(INTENTIONAL_COLOUR)
+                spine.set_linewidth(1.5)
+    fig.supxlabel("environment steps", fontsize=9)
+    fig.supylabel("test reward (mean per step)", fontsize=9)
+    fig.suptitle(f"{run.experiment}, {run.name}: the {k} heads' test rewards (intentional head in "
+                 f"red; dotted: first evaluation)", fontsize=10)
+    return _save(fig, out_dir, f"heads-{run.name}")
+
+
+# --- the summary table ---------------------------------------------------------------------------
+
+
+def summarise(runs: list[RunData]) -> list[dict]:
+    """Per schedule and task count: the intentional head at the common final step (the last
+    evaluation step every seed with metrics has reached), over seeds."""
+    table = []
+    order = {s: i for i, s in enumerate(_schedules(runs))}
+    for (schedule, tasks), group in sorted(_group(runs).items(), key=lambda kv: (order[kv[0][0]], kv[0][1])):
+        group = [r for r in group if r.step.size]
+        if not group:
+            continue
+        common = set(group[0].step.tolist()).intersection(*(r.step.tolist() for r in group[1:]))
+        finals, successes = [], []
+        for run in group:
+            idx = run.step.tolist().index(max(common)) if common else run.step.size - 1
+            finals.append(run.reward[idx, run.intentional])
+            successes.append(run.success[idx, run.intentional])
+        table.append({
+            "experiment": group[0].experiment,
+            "schedule": schedule,
+            "tasks": tasks,
+            "label": curve_label(tasks),
+            "seeds": len(group),
+            "step": int(max(common)) if common else int(min(r.step[-1] for r in group)),
+            "max_step": int(max(r.step[-1] for r in group)),
+            "reward_mean": float(np.mean(finals)),
+            "reward_min": float(np.min(finals)),
+            "reward_max": float(np.max(finals)),
+            "success_mean": float(np.mean(successes)),
+            "success_min": float(np.min(successes)),
+            "success_max": float(np.max(successes)),
+            "initial_reward_mean": float(np.mean([r.reward[0, r.intentional] for r in group])),
+        })
+    return table
+
+
+def write_summary(table: list[dict], out_dir: Path, title: str) -> list[Path]:
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=SUMMARY_FIELDS, lineterminator="\n")
+    writer.writeheader()
+    for row in table:
+        writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in row.items()})
+    csv_path = out_dir / "summary.csv"
+    _atomic_write_bytes(csv_path, buf.getvalue().encode())
+
+    lines = [f"# {title}", "",
+             "Intentional task's test reward (mean per step) at the common final step (the last "
+             "evaluation every seed has reached), over seeds; success at the episode's last step.",
+             "",
+             "| schedule | tasks | seeds | step | test reward mean | min | max | success | initial |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for row in table:
+        step = f"{row['step']}" + (f" (max {row['max_step']})" if row["max_step"] != row["step"] else "")
+        lines.append(
+            f"| {row['schedule']} | {row['label']} | {row['seeds']} | {step} | "
+            f"{row['reward_mean']:.3f} | {row['reward_min']:.3f} | {row['reward_max']:.3f} | "
+            f"{row['success_mean']:.2f} | {row['initial_reward_mean']:.3f} |"
+        )
+    md_path = out_dir / "summary.md"
+    _atomic_write_bytes(md_path, ("\n".join(lines) + "\n").encode())
+    return [csv_path, md_path]
+
+
+# --- entry points ------------------------------------------------------------------------------
+
+
+def plot_run(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
+    """Figure 4 of one run (every head's test reward) into `out_dir` (default the run folder)."""
+    run = load_run_data(run_dir)
+    if not run.step.size:
+        raise ValueError(f"{run_dir} has no evaluations yet (empty {METRICS_NAME})")
+    return plot_heads(run, Path(out_dir) if out_dir is not None else Path(run_dir))
+
+
+def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None,
+               run: str | Path | None = None) -> list[Path]:
+    """Every figure and the summary of a sweep folder; returns the files written.
+
+    `out_dir` defaults to `<sweep_dir>/plots`; `run` picks the run of the per-head figure
+    (default: the largest task count, seed 0, of the first schedule)."""
+    sweep_dir = Path(sweep_dir)
+    runs = [r for r in load_sweep(sweep_dir) if r.step.size]
+    if not runs:
+        raise ValueError(f"no run in {sweep_dir} has evaluations yet")
+    out = Path(out_dir) if out_dir is not None else sweep_dir / "plots"
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    for schedule in _schedules(runs):
+        written += plot_intentional(runs, out, schedule)
+    written += plot_schedules(runs, out)
+    if run is not None:
+        written += plot_run(run, out)
+    else:
+        schedule = _schedules(runs)[0]
+        candidates = sorted((r for r in runs if r.schedule == schedule), key=lambda r: (-r.tasks, r.seed))
+        written += plot_heads(candidates[0], out)
+    title = f"{runs[0].experiment}: {runs[0].intentional_task} ({sweep_dir})"
+    written += write_summary(summarise(runs), out, title)
+    return written
+
+
+def add_parser(subparsers) -> argparse.ArgumentParser:
+    """Add `iu plot` to the `iu` command line's subparsers; returns its parser."""
+    p = subparsers.add_parser(
+        "plot", help="figures (PNG and PDF) and a summary table of a sweep or a run",
+        description="Plot a sweep folder written by `iu sweep`: the intentional task's test "
+        "reward per task count (mean over seeds, min-max band; the paper's figures 3 and 5), "
+        "schedules compared when there are several, every head of one run (figure 4), and "
+        "summary.csv/summary.md. Given a run folder instead, plot its heads only.",
+    )
+    p.add_argument("sweep", metavar="SWEEP_DIR", help="sweep folder (or a single run folder)")
+    p.add_argument("--out", metavar="DIR", help="where to write (default SWEEP_DIR/plots; for a "
+                   "run folder, the run folder)")
+    p.add_argument("--run", metavar="RUN_DIR", help="run of the per-head figure (default the "
+                   "largest task count, seed 0)")
+    return p
+
+
+def main(args: argparse.Namespace) -> int:
+    """`iu plot`: print the files written, one a line."""
+    target = Path(args.sweep)
+    if (target / CONFIG_NAME).is_file():
+        files = plot_run(target, args.out)
+    else:
+        files = plot_sweep(target, args.out, args.run)
+    for path in files:
+        print(path)
+    return 0

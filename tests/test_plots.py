@@ -1,0 +1,166 @@
+"""iu.experiments.plots on hand-written run folders (no training, no torch)."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from iu.experiments import plots
+
+TASKS = {1: ["near(red, blue)"],
+         6: ["near(red, blue)", "far(red, blue)", "near(red, fist)", "far(red, fist)",
+             "near(blue, fist)", "far(blue, fist)"]}
+
+
+def reward(tasks: int, seed: int, step: int, head: int) -> float:
+    return round(0.01 * tasks + 0.001 * seed + step / 10_000 + 0.01 * head, 6)
+
+
+def write_run(folder: Path, *, tasks: int, seed: int, schedule: str = "fixed", steps: int = 600,
+              reached: int | None = None, eval_every: int = 200, experiment: str = "fig3-left",
+              half_line: bool = False) -> Path:
+    names = TASKS[tasks]
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps({
+        "experiment": experiment, "tasks": tasks, "seed": seed, "steps": steps, "out": str(folder),
+        "schedule": schedule, "task_names": names, "intentional_index": 0,
+    }))
+    rows = []
+    for step in range(eval_every, (steps if reached is None else reached) + 1, eval_every):
+        rows.append({
+            "step": step, "wall_s": 1.0, "train_reward": 0.0,
+            "test_reward": [reward(tasks, seed, step, h) for h in range(len(names))],
+            "test_success": [float((seed + step // eval_every) % 2) for _ in names],
+            "test_episodes": [1] * len(names),
+        })
+    text = "".join(json.dumps(r) + "\n" for r in rows)
+    if half_line:
+        text += '{"step": 99999, "test_rew'
+    (folder / "metrics.jsonl").write_text(text)
+    return folder
+
+
+@pytest.fixture
+def sweep_dir(tmp_path: Path) -> Path:
+    root = tmp_path / "sweep"
+    for schedule in ("fixed", "adaptive"):
+        for tasks in (1, 6):
+            for seed in range(3):
+                # seed 2 of k6-fixed is unfinished: it stopped at 400 of 600 steps
+                reached = 400 if (schedule, tasks, seed) == ("fixed", 6, 2) else None
+                write_run(root / f"k{tasks}-{schedule}-s{seed}", tasks=tasks, seed=seed,
+                          schedule=schedule, reached=reached, half_line=reached is not None)
+    (root / "errors").mkdir()  # not a run folder: ignored
+    return root
+
+
+def _rows(path: Path) -> list[dict]:
+    with path.open() as handle:
+        return list(csv.DictReader(handle))
+
+
+def test_plot_sweep_writes_every_figure_and_summary(sweep_dir: Path) -> None:
+    files = plots.plot_sweep(sweep_dir)
+    names = {p.name for p in files}
+    for stem in ("intentional-fixed", "intentional-adaptive", "schedules-k6", "heads-k6-fixed-s0"):
+        assert {f"{stem}.png", f"{stem}.pdf"} <= names
+    assert {"summary.csv", "summary.md"} <= names
+    for path in files:
+        assert path.parent == sweep_dir / "plots"
+        assert path.stat().st_size > 0
+    for path in files:
+        if path.suffix == ".png":
+            assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+        elif path.suffix == ".pdf":
+            assert path.read_bytes()[:5] == b"%PDF-"
+    assert not [p for p in (sweep_dir / "plots").iterdir() if p.name.startswith(".")]  # no temp files
+
+
+def test_summary_equals_metrics(sweep_dir: Path) -> None:
+    plots.plot_sweep(sweep_dir)
+    table = {(r["schedule"], int(r["tasks"])): r for r in _rows(sweep_dir / "plots" / "summary.csv")}
+    assert set(table) == {(s, k) for s in ("fixed", "adaptive") for k in (1, 6)}
+    for (schedule, tasks), row in table.items():
+        # the common final step: 400 for k6-fixed (seed 2 stopped there), else 600
+        step = 400 if (schedule, tasks) == ("fixed", 6) else 600
+        finals, successes = [], []
+        for seed in range(3):
+            lines = (sweep_dir / f"k{tasks}-{schedule}-s{seed}" / "metrics.jsonl").read_text().splitlines()
+            rows = [json.loads(line) for line in lines if line.endswith("}")]
+            (at,) = [r for r in rows if r["step"] == step]
+            finals.append(at["test_reward"][0])
+            successes.append(at["test_success"][0])
+        assert int(row["seeds"]) == 3
+        assert int(row["step"]) == step
+        assert int(row["max_step"]) == 600
+        assert float(row["reward_mean"]) == pytest.approx(np.mean(finals), abs=1e-12)
+        assert float(row["reward_min"]) == pytest.approx(min(finals), abs=1e-12)
+        assert float(row["reward_max"]) == pytest.approx(max(finals), abs=1e-12)
+        assert float(row["success_mean"]) == pytest.approx(np.mean(successes), abs=1e-12)
+        assert row["label"] == ("DDPG (1 task)" if tasks == 1 else "IU, 6 tasks")
+    md = (sweep_dir / "plots" / "summary.md").read_text()
+    assert "| fixed | IU, 6 tasks | 3 | 400 (max 600) |" in md
+    assert "DDPG (1 task)" in md
+
+
+def test_aggregate_aligns_unfinished_runs(sweep_dir: Path) -> None:
+    runs = [plots.load_run_data(sweep_dir / f"k6-fixed-s{s}") for s in range(3)]
+    assert runs[2].step.tolist() == [200, 400]  # the half-written line is left out
+    curve = plots.aggregate(runs)
+    assert curve.step.tolist() == [200, 400, 600]
+    assert curve.count.tolist() == [3, 3, 2]
+    assert curve.partial_from == 600
+    at600 = [reward(6, s, 600, 0) for s in (0, 1)]
+    assert curve.mean[2] == pytest.approx(np.mean(at600))
+    assert curve.low[2] == min(at600) and curve.high[2] == max(at600)
+    full = plots.aggregate([plots.load_run_data(sweep_dir / f"k1-fixed-s{s}") for s in range(3)])
+    assert full.partial_from is None
+
+
+def test_plot_run_and_chosen_run(sweep_dir: Path, tmp_path: Path) -> None:
+    files = plots.plot_run(sweep_dir / "k6-adaptive-s1")
+    assert sorted(p.name for p in files) == ["heads-k6-adaptive-s1.pdf", "heads-k6-adaptive-s1.png"]
+    assert all(p.parent == sweep_dir / "k6-adaptive-s1" and p.stat().st_size > 0 for p in files)
+    out = tmp_path / "figs"
+    files = plots.plot_sweep(sweep_dir, out, run=sweep_dir / "k1-fixed-s2")
+    assert (out / "heads-k1-fixed-s2.png").stat().st_size > 0
+    assert not (out / "heads-k6-fixed-s0.png").exists()
+
+
+def test_single_schedule_sweep_has_no_comparison(tmp_path: Path) -> None:
+    for seed in range(2):
+        write_run(tmp_path / f"k1-fixed-s{seed}", tasks=1, seed=seed)
+    names = {p.name for p in plots.plot_sweep(tmp_path)}
+    assert "intentional-fixed.png" in names and not any(n.startswith("schedules") for n in names)
+    assert "heads-k1-fixed-s0.png" in names
+
+
+def test_cli(sweep_dir: Path, capsys) -> None:
+    parser = argparse.ArgumentParser(prog="iu")
+    sub = parser.add_subparsers(dest="command")
+    plots.add_parser(sub)
+    out = sweep_dir / "cli"
+    assert plots.main(parser.parse_args(["plot", str(sweep_dir), "--out", str(out)])) == 0
+    printed = capsys.readouterr().out.split()
+    assert str(out / "summary.csv") in printed and all(Path(p).exists() for p in printed)
+    assert plots.main(parser.parse_args(["plot", str(sweep_dir / "k1-fixed-s0")])) == 0
+    assert str(sweep_dir / "k1-fixed-s0" / "heads-k1-fixed-s0.png") in capsys.readouterr().out
+    help_text = sub.choices["plot"].format_help()
+    assert "SWEEP_DIR" in help_text and "--run" in help_text
+
+
+def test_errors(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="no run folders"):
+        plots.plot_sweep(tmp_path)
+    with pytest.raises(ValueError, match="not a folder"):
+        plots.plot_sweep(tmp_path / "missing")
+    write_run(tmp_path / "k1-fixed-s0", tasks=1, seed=0, reached=0)  # no evaluations yet
+    with pytest.raises(ValueError, match="evaluations"):
+        plots.plot_sweep(tmp_path)
+    with pytest.raises(ValueError, match="not a run folder"):
+        plots.plot_run(tmp_path)
