@@ -1,0 +1,132 @@
+"""Learner updates per second: the stacked-head learner against the per-head-loop reference.
+
+    python -m bench.learner_speed                 # K = 1, 18, 43 at batch 64 and 256
+    python -m bench.learner_speed --heads 43 --batches 64 --seconds 4 --precision bfloat16
+
+Both learners start from the same weights and update on the same fixed batch, in alternating
+rounds within one process, so that their ratio holds on a shared, noisy machine; the rate
+reported is the median over rounds. `flops_per_update` counts the matmul FLOPs of one update
+analytically (2 per multiply-add: forward, weight gradients, and the input gradients the
+update needs); elementwise work is not counted. `matmul_gflops` is this machine's float32
+matmul rate (1024 x 1024, same threads), measured in the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+
+import torch
+
+from iu.agent.config import AgentConfig
+from iu.agent.learner import Learner
+from iu.agent.reference import ReferenceLearner
+from iu.agent.replay import Batch
+
+THREADS = 2
+
+
+def flops_per_update(K: int, batch: int, obs_dim: int = 8, action_dim: int = 2,
+                     actor_hidden: int = 200, critic_hidden: int = 400, critic_form: str = "preactivation") -> int:
+    """Matmul FLOPs of one `Learner.update` (see the module docstring)."""
+    O, A, Ha, Hc = obs_dim, action_dim, actor_hidden, critic_hidden
+    actor = 2 * (O * Ha + Ha * Ha + K * Ha * Ha + K * Ha * A)  # forward, per sample
+    trunk = 2 * (O * Hc + Hc * Hc)
+    heads = 2 * (K * A * Hc + K * Hc) + (2 * K * Hc if critic_form == "additive" else 0)
+    critic = trunk + heads
+    target = actor + critic  # mu'(s') and Q'(s', mu'(s')), no gradient
+    # Critic loss: forward, weight gradients (= forward), input gradients except into s and a_j.
+    critic_step = critic + critic + (critic - 2 * O * Hc - 2 * K * A * Hc)
+    # Actor loss: actor forward, critic trunk (no grad) and heads, dQ/da through the heads'
+    # output and action layers, then the actor's weight and input gradients (not into s).
+    actor_step = actor + trunk + heads + 2 * K * Hc * (1 + A) + actor + (actor - 2 * O * Ha)
+    return batch * (target + critic_step + actor_step)
+
+
+def matmul_gflops(n: int = 1024, seconds: float = 0.5) -> float:
+    """Float32 matmul rate of this machine (best of a few rounds)."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    best = 0.0
+    for _ in range(5):
+        t0, reps = time.perf_counter(), 0
+        while time.perf_counter() - t0 < seconds / 5:
+            a @ b
+            reps += 1
+        best = max(best, 2 * n ** 3 * reps / (time.perf_counter() - t0) / 1e9)
+    return best
+
+
+def _batch(K: int, B: int, obs_dim: int, action_dim: int) -> Batch:
+    g = torch.Generator().manual_seed(0)
+    return Batch(torch.randn(B, obs_dim, generator=g), torch.rand(B, action_dim, generator=g) * 2 - 1,
+                 (torch.rand(B, K, generator=g) < 0.1).float(), torch.randn(B, obs_dim, generator=g), torch.zeros(B))
+
+
+def _rate(fn, seconds: float) -> float:
+    t0, n = time.perf_counter(), 0
+    while True:
+        fn()
+        n += 1
+        el = time.perf_counter() - t0
+        if el >= seconds:
+            return n / el
+
+
+def measure(K: int, batch: int = 64, seconds: float = 2.0, *, obs_dim: int = 8, action_dim: int = 2,
+            config: AgentConfig | None = None, reference: bool = True, rounds: int = 5) -> dict:
+    """Updates per second of `Learner` (and of the per-head-loop reference) at K heads.
+
+    Spends about `seconds` on each learner, split into `rounds` alternating rounds."""
+    torch.set_num_threads(THREADS)
+    cfg = config or AgentConfig(batch_size=batch)
+    learner = Learner(cfg, obs_dim, action_dim, K, seed=0)
+    b = _batch(K, batch, obs_dim, action_dim)
+    fns = {"updates_per_s": lambda: learner.update(b)}
+    if reference:
+        ref = ReferenceLearner(cfg, learner.state.actor, learner.state.critic)
+        fns["reference_updates_per_s"] = lambda: ref.update(b)
+    for fn in fns.values():  # warm-up: allocations, first-call dispatch
+        for _ in range(3):
+            fn()
+    rates: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            rates[k].append(_rate(fn, seconds / rounds))
+    out: dict = {"K": K, "batch": batch, "precision": cfg.precision, "threads": torch.get_num_threads()}
+    for k, r in rates.items():
+        out[k] = statistics.median(r)
+    if not reference:
+        out["reference_updates_per_s"] = float("nan")
+    out["speedup"] = out["updates_per_s"] / out["reference_updates_per_s"]
+    out["flops_per_update"] = flops_per_update(K, batch, obs_dim, action_dim, cfg.actor_hidden,
+                                               cfg.critic_hidden, cfg.critic_form)
+    out["gflops_per_s"] = out["flops_per_update"] * out["updates_per_s"] / 1e9
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--heads", type=int, nargs="+", default=[1, 18, 43])
+    p.add_argument("--batches", type=int, nargs="+", default=[64, 256])
+    p.add_argument("--seconds", type=float, default=2.0, help="per learner per configuration")
+    p.add_argument("--precision", choices=["float32", "bfloat16"], default="float32")
+    p.add_argument("--no-reference", action="store_true")
+    args = p.parse_args(argv)
+    torch.set_num_threads(THREADS)
+    peak = matmul_gflops()
+    print(f"torch {torch.__version__}, {THREADS} threads, float32 matmul {peak:.0f} GFLOP/s")
+    print(f"{'K':>3} {'batch':>5} {'updates/s':>10} {'reference':>10} {'speedup':>8} "
+          f"{'MFLOP/upd':>10} {'GFLOP/s':>8} {'% matmul':>8}")
+    for B in args.batches:
+        for K in args.heads:
+            cfg = AgentConfig(batch_size=B, precision=args.precision)
+            r = measure(K, B, args.seconds, config=cfg, reference=not args.no_reference)
+            print(f"{K:>3} {B:>5} {r['updates_per_s']:>10.1f} {r['reference_updates_per_s']:>10.1f} "
+                  f"{r['speedup']:>7.1f}x {r['flops_per_update'] / 1e6:>10.1f} {r['gflops_per_s']:>8.1f} "
+                  f"{100 * r['gflops_per_s'] / peak:>7.0f}%", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,190 @@
+"""Behaviour: Ornstein-Uhlenbeck exploration noise and the choice of which head to follow.
+
+The behaviour policy is `beta(a|s) = mu_i(s) + Z` (paper section 2) with Z from an OU process and
+i the followed head, chosen by a schedule (paper sections 2 and 5). A schedule's interface:
+
+    head = schedule.start_episode(obs, learner)  # at reset; obs: the first observation
+    head = schedule.step(rewards)                # after each step; rewards: the K task rewards
+
+`step` returns the head to follow at the next step. Each schedule (and each noise process)
+should get its own `np.random.Generator`, so that their `state_dict`s restore independently.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+
+
+def _rng(rng: np.random.Generator | int | None) -> np.random.Generator:
+    return rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+
+
+def _restore_rng(state: dict[str, Any]) -> np.random.Generator:
+    rng = np.random.default_rng()
+    rng.bit_generator.state = state
+    return rng
+
+
+class OrnsteinUhlenbeck:
+    """Temporally correlated noise `x <- x + theta (mu - x) dt + sigma sqrt(dt) N(0, I)`
+    (Lillicrap et al. 2016: theta 0.15, sigma 0.2), starting from `mu` at each `reset()`."""
+
+    def __init__(self, action_dim: int, theta: float = 0.15, sigma: float = 0.2, dt: float = 1.0,
+                 rng: np.random.Generator | int | None = None, mu: float = 0.0):
+        if action_dim < 1 or theta < 0 or sigma < 0 or dt <= 0:
+            raise ValueError(f"OrnsteinUhlenbeck needs action_dim >= 1, theta >= 0, sigma >= 0, dt > 0; "
+                             f"got {action_dim}, {theta}, {sigma}, {dt}")
+        self.action_dim, self.theta, self.sigma, self.dt, self.mu = action_dim, theta, sigma, dt, mu
+        self.rng = _rng(rng)
+        self.x = np.full(action_dim, mu, dtype=np.float64)
+
+    def reset(self) -> None:
+        """Back to the mean (at the start of an episode)."""
+        self.x[:] = self.mu
+
+    def sample(self) -> np.ndarray:
+        """Advance one step and return the noise, float32 (action_dim,)."""
+        noise = self.rng.standard_normal(self.action_dim)
+        self.x += self.theta * (self.mu - self.x) * self.dt + self.sigma * np.sqrt(self.dt) * noise
+        return self.x.astype(np.float32)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"x": self.x.tolist(), "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        x = np.asarray(state["x"], dtype=np.float64)
+        if x.shape != (self.action_dim,):
+            raise ValueError(f"OU state has shape {x.shape}, expected ({self.action_dim},)")
+        self.x, self.rng = x.copy(), _restore_rng(state["rng"])
+
+
+class Schedule:
+    """Base: follows `self.head`; subclasses decide when it changes."""
+
+    name = ""
+
+    def __init__(self, num_heads: int, intentional: int, rng: np.random.Generator | int | None = None):
+        if num_heads < 1 or not 0 <= intentional < num_heads:
+            raise ValueError(f"intentional head {intentional} out of range [0, {num_heads})")
+        self.num_heads, self.intentional = int(num_heads), int(intentional)
+        self.rng = _rng(rng)
+        self.head = self.intentional
+
+    def start_episode(self, obs: np.ndarray | None = None, learner: Any = None) -> int:
+        return self.head
+
+    def step(self, rewards: np.ndarray) -> int:
+        return self.head
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"head": self.head, "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.head, self.rng = int(state["head"]), _restore_rng(state["rng"])
+
+
+class Fixed(Schedule):
+    """Always the intentional head (the paper's default)."""
+
+    name = "fixed"
+
+
+class RandomEpisode(Schedule):
+    """A head drawn uniformly from all K at the start of each episode, followed all episode."""
+
+    name = "random-episode"
+
+    def start_episode(self, obs=None, learner=None) -> int:
+        self.head = int(self.rng.integers(self.num_heads))
+        return self.head
+
+
+class SwitchOnSuccess(Schedule):
+    """Each episode starts on the intentional head. After a step where the followed head's own
+    task gave reward > 0, follow a head drawn uniformly from the other K - 1 (at most one switch
+    per step; the new head may switch again after the next step if its task is rewarded too).
+    With K = 1 it never switches."""
+
+    name = "switch-on-success"
+
+    def start_episode(self, obs=None, learner=None) -> int:
+        self.head = self.intentional
+        return self.head
+
+    def step(self, rewards: np.ndarray) -> int:
+        if self.num_heads > 1 and rewards[self.head] > 0:
+            other = int(self.rng.integers(self.num_heads - 1))
+            self.head = other + (other >= self.head)  # uniform over heads != current
+        return self.head
+
+
+class Uniform(Schedule):
+    """A uniform mixture of the actors: a head drawn uniformly from all K at every step
+    (and at the episode's start). The OU noise process is not reset at a switch."""
+
+    name = "uniform"
+
+    def start_episode(self, obs=None, learner=None) -> int:
+        self.head = int(self.rng.integers(self.num_heads))
+        return self.head
+
+    def step(self, rewards: np.ndarray) -> int:
+        return self.start_episode()
+
+
+class Adaptive(Schedule):
+    """Chosen by the critics at the start of each episode, followed all episode.
+
+    With probability `intentional_prob` the intentional head; otherwise head i with probability
+    `softmax(-z_i / temperature)`, where `z = (q - mean(q)) / (std(q) + 1e-6)` standardises
+    `q_i = Q_i(s0, mu_i(s0))` (`learner.q_values`) across heads, so that tasks the critics rate
+    low are favoured whatever the reward scale. Needs the learner at `start_episode`.
+    """
+
+    name = "adaptive"
+
+    def __init__(self, num_heads: int, intentional: int, rng=None, temperature: float = 1.0,
+                 intentional_prob: float = 0.5):
+        super().__init__(num_heads, intentional, rng)
+        if not temperature > 0 or not 0 <= intentional_prob <= 1:
+            raise ValueError(f"adaptive schedule needs temperature > 0 and intentional_prob in [0, 1], "
+                             f"got {temperature}, {intentional_prob}")
+        self.temperature, self.intentional_prob = float(temperature), float(intentional_prob)
+        self.last_probs = np.full(num_heads, 1.0 / num_heads)
+
+    def probabilities(self, q: np.ndarray) -> np.ndarray:
+        """The distribution over heads given the K values `q` (intentional mass included)."""
+        q = np.asarray(q, dtype=np.float64).reshape(-1)
+        z = (q - q.mean()) / (q.std() + 1e-6)
+        logits = -z / self.temperature
+        p = np.exp(logits - logits.max())
+        p *= (1.0 - self.intentional_prob) / p.sum()
+        p[self.intentional] += self.intentional_prob
+        return p
+
+    def start_episode(self, obs=None, learner=None) -> int:
+        if learner is None or obs is None:
+            raise ValueError("the adaptive schedule needs obs and learner at start_episode")
+        q = learner.q_values(np.asarray(obs, dtype=np.float32).reshape(1, -1))[0]
+        self.last_probs = self.probabilities(q)
+        self.head = int(self.rng.choice(self.num_heads, p=self.last_probs))
+        return self.head
+
+
+SCHEDULES: dict[str, Callable[..., Schedule]] = {
+    cls.name: cls for cls in (Fixed, RandomEpisode, SwitchOnSuccess, Uniform, Adaptive)
+}
+
+
+def make_schedule(name: str, num_heads: int, intentional: int,
+                  rng: np.random.Generator | int | None = None, **options) -> Schedule:
+    """The schedule called `name` (one of `SCHEDULES`); `options` go to its constructor
+    (`adaptive`: temperature, intentional_prob)."""
+    if name not in SCHEDULES:
+        raise ValueError(f"unknown behaviour schedule {name!r}; choose from {', '.join(SCHEDULES)}")
+    try:
+        return SCHEDULES[name](num_heads, intentional, rng, **options)
+    except TypeError as e:  # an option this schedule does not take
+        raise ValueError(f"behaviour schedule {name!r}: {e}") from None

@@ -1,0 +1,118 @@
+"""Agent hyperparameters (SPEC section 3: Lillicrap et al. 2016, Appendix A)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+CRITIC_FORMS = ("preactivation", "additive")
+PRECISIONS = ("float32", "bfloat16")
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentConfig:
+    """Everything the learner needs besides the problem's sizes. Invalid values raise ValueError."""
+
+    actor_hidden: int = 200
+    """Actor width: two shared tanh layers, then per head one tanh layer of this width and a
+    linear output to the action, squashed by tanh to [-1, 1]."""
+
+    critic_hidden: int = 400
+    """Critic width: a shared tanh layer on the observation, a second layer that the per-head
+    action branch joins (see `critic_form`), then a per-head linear output to Q."""
+
+    critic_form: str = "preactivation"
+    """How the action enters the critic. "preactivation" (default):
+    `h_i = tanh(W2 h1(s) + b2 + U_i a_i + c_i)`, `Q_i = v_i . h_i + d_i`.
+    "additive" (the paper's figure, literally):
+    `Q_i = v_i . (tanh(W2 h1(s) + b2) + tanh(U_i a_i + c_i)) + d_i`, additively separable,
+    so dQ_i/da is the same in every state."""
+
+    actor_lr: float = 1e-4
+    """Adam learning rate of the actor."""
+
+    critic_lr: float = 1e-3
+    """Adam learning rate of the critic."""
+
+    critic_l2: float = 1e-2
+    """L2 weight decay on the critic's weight matrices (not biases), i.e. `critic_l2/2 ||W||^2`
+    added to the loss (Adam's coupled `weight_decay`), as Lillicrap."""
+
+    gamma: float = 0.99
+    """Discount factor."""
+
+    tau: float = 1e-3
+    """Soft target update rate: `target <- (1 - tau) target + tau online` after every update."""
+
+    batch_size: int = 64
+    """Minibatch size of one update."""
+
+    replay_size: int = 1_000_000
+    """Replay capacity in transitions (a ring: the oldest is overwritten)."""
+
+    ou_theta: float = 0.15
+    """Ornstein-Uhlenbeck mean reversion rate."""
+
+    ou_sigma: float = 0.2
+    """Ornstein-Uhlenbeck noise scale."""
+
+    warmup: int = 1000
+    """Environment steps collected before the first update (the replay must also hold at
+    least one batch)."""
+
+    updates_per_step: int = 1
+    """Learner updates per environment step after the warm-up."""
+
+    device: str = "cpu"
+    """Torch device of the networks and of sampled batches."""
+
+    precision: str = "float32"
+    """"float32" (default) or "bfloat16": the update's matmuls in the actor and the critic's
+    state trunk take bf16-rounded inputs with fp32 accumulation (oneDNN; AMX where the CPU has
+    it). Parameters, activations, optimiser state, the critic's per-head layers (Q itself) and
+    the losses stay float32."""
+
+    def __post_init__(self) -> None:
+        def positive_int(name: str) -> None:
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"AgentConfig.{name} must be a positive integer, got {v!r}")
+
+        def number(name: str, lo: float, hi: float, lo_open: bool, hi_open: bool) -> None:
+            v = getattr(self, name)
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            if ok:
+                ok = (v > lo if lo_open else v >= lo) and (v < hi if hi_open else v <= hi)
+            if not ok:
+                lb, rb = "(" if lo_open else "[", ")" if hi_open else "]"
+                raise ValueError(f"AgentConfig.{name} must be in {lb}{lo}, {hi}{rb}, got {v!r}")
+
+        for name in ("actor_hidden", "critic_hidden", "batch_size", "replay_size",
+                     "updates_per_step"):
+            positive_int(name)
+        if isinstance(self.warmup, bool) or not isinstance(self.warmup, int) or self.warmup < 0:
+            raise ValueError(f"AgentConfig.warmup must be a non-negative integer, got {self.warmup!r}")
+        if self.batch_size > self.replay_size:
+            raise ValueError(f"AgentConfig.batch_size ({self.batch_size}) must not exceed "
+                             f"replay_size ({self.replay_size})")
+        number("actor_lr", 0.0, math.inf, True, True)
+        number("critic_lr", 0.0, math.inf, True, True)
+        number("critic_l2", 0.0, math.inf, False, True)
+        number("gamma", 0.0, 1.0, False, False)
+        number("tau", 0.0, 1.0, True, False)
+        number("ou_theta", 0.0, math.inf, False, True)
+        number("ou_sigma", 0.0, math.inf, False, True)
+        if self.critic_form not in CRITIC_FORMS:
+            raise ValueError(f"AgentConfig.critic_form must be one of {CRITIC_FORMS}, "
+                             f"got {self.critic_form!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"AgentConfig.precision must be one of {PRECISIONS}, "
+                             f"got {self.precision!r}")
+        if not isinstance(self.device, str) or not self.device:
+            raise ValueError(f"AgentConfig.device must be a device string, got {self.device!r}")
+        try:
+            import torch
+
+            torch.device(self.device)
+        except (RuntimeError, TypeError) as e:
+            raise ValueError(f"AgentConfig.device: {e}") from None

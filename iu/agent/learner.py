@@ -1,0 +1,226 @@
+"""The IU learner: multi-head DDPG updates (paper eq. 2-4) on an explicit training state."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import ctypes
+import dataclasses
+import sys
+from typing import Any
+
+import numpy as np
+import torch
+
+from iu.agent.config import AgentConfig
+from iu.agent.losses import actor_loss, critic_loss
+from iu.agent.networks import Actor, Critic, matmul_precision
+from iu.agent.replay import Batch
+
+
+@dataclasses.dataclass
+class TrainingState:
+    """Everything an update reads and writes."""
+
+    actor: Actor
+    critic: Critic
+    target_actor: Actor
+    target_critic: Critic
+    actor_opt: torch.optim.Adam
+    critic_opt: torch.optim.Adam
+    num_updates: int = 0
+
+
+_MALLOC_TUNED = False
+
+
+def tune_malloc() -> bool:
+    """Keep freed memory in the process heap (glibc only; once per process; True if applied).
+
+    An update allocates tensors of several MB (per-head activations, gradients). glibc serves
+    those from fresh mmap'd pages, or trims the heap when they are freed, so every update took
+    ~1000 page faults, about 10% of its time at K = 43. With a high mmap threshold and no heap
+    trimming the same pages are reused. The cost: the heap does not shrink back to the OS.
+    """
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED or not sys.platform.startswith("linux"):
+        return _MALLOC_TUNED
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        libc.gnu_get_libc_version  # glibc, not musl
+    except (OSError, AttributeError):
+        return False
+    M_TRIM_THRESHOLD, M_TOP_PAD, M_MMAP_THRESHOLD = -1, -2, -3
+    ok = all(libc.mallopt(opt, val) == 1 for opt, val in (
+        (M_MMAP_THRESHOLD, 1 << 30), (M_TRIM_THRESHOLD, 1 << 30), (M_TOP_PAD, 64 << 20)))
+    _MALLOC_TUNED = ok
+    return ok
+
+
+def _adam(params, lr: float, **kw) -> torch.optim.Adam:
+    # Fused Adam is one kernel for all parameters (PROBES: ~25% faster update than the default).
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True, **kw)
+    except (RuntimeError, ValueError):  # a device without a fused kernel
+        return torch.optim.Adam(params, lr=lr, foreach=True, **kw)
+
+
+class Learner:
+    """Owns a `TrainingState` and updates it from replayed batches.
+
+    `update` does, in order: the critic step (eq. 2-3, every head regressing on the replayed
+    action with its own reward and its own target), the actor step (eq. 4, summed over heads,
+    through the critic just updated, its parameters held fixed), then the soft target update.
+    Deterministic on the CPU given `seed` (networks are initialised from their own generator;
+    updates draw no random numbers).
+    """
+
+    def __init__(self, config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0):
+        for name, v in (("obs_dim", obs_dim), ("action_dim", action_dim), ("num_heads", num_heads)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"Learner {name} must be a positive integer, got {v!r}")
+        self.config = config
+        self.obs_dim, self.action_dim, self.num_heads = int(obs_dim), int(action_dim), int(num_heads)
+        self.device = torch.device(config.device)
+        gen = torch.Generator().manual_seed(int(seed))
+        actor = Actor(obs_dim, action_dim, num_heads, config.actor_hidden, generator=gen).to(self.device)
+        critic = Critic(obs_dim, action_dim, num_heads, config.critic_hidden, config.critic_form,
+                        generator=gen).to(self.device)
+        target_actor, target_critic = copy.deepcopy(actor), copy.deepcopy(critic)
+        for p in (*target_actor.parameters(), *target_critic.parameters()):
+            p.requires_grad_(False)
+        weights = {id(p) for p in critic.weight_matrices()}
+        critic_groups = [
+            {"params": [p for p in critic.parameters() if id(p) in weights], "weight_decay": config.critic_l2},
+            {"params": [p for p in critic.parameters() if id(p) not in weights], "weight_decay": 0.0},
+        ]
+        self.state = TrainingState(
+            actor=actor, critic=critic, target_actor=target_actor, target_critic=target_critic,
+            actor_opt=_adam(actor.parameters(), config.actor_lr),
+            critic_opt=_adam(critic_groups, config.critic_lr),
+        )
+        # Flat, matched parameter lists for the one-call soft update.
+        self._targets = [*target_actor.parameters(), *target_critic.parameters()]
+        self._onlines = [*actor.parameters(), *critic.parameters()]
+        if self.device.type == "cpu":
+            tune_malloc()
+
+    # ------------------------------------------------------------------ updates
+
+    def _precision(self):
+        if self.config.precision == "bfloat16":
+            return matmul_precision("bfloat16")
+        return contextlib.nullcontext()
+
+    def update(self, batch: Batch, *, as_tensors: bool = False) -> dict[str, Any]:
+        """One update from `batch`; returns `critic_loss`, `actor_loss` and `q_mean` (the
+        replayed-action Q averaged over batch and heads) as floats.
+
+        With `as_tensors=True` the metrics stay 0-d tensors, so no device sync is forced (this
+        matters on a GPU; on the CPU `.item()` costs about a microsecond); call `.item()` when
+        logging.
+        """
+        s, cfg = self.state, self.config
+        obs, action, rewards, next_obs, terminal = batch
+        with self._precision():
+            with torch.no_grad():
+                # Target Q'_i(s', mu'_i(s')) of every head at its own target action (eq. 2).
+                next_q = s.target_critic(next_obs, s.target_actor(next_obs))
+
+            # Critic step (eq. 2-3): every head at the same replayed action a_j.
+            q = s.critic(obs, action)
+            c_loss = critic_loss(q, rewards, next_q, 1.0 - terminal, cfg.gamma)
+            s.critic_opt.zero_grad(set_to_none=True)
+            c_loss.backward()
+            s.critic_opt.step()
+
+            # Actor step (eq. 4) through the updated critic (Lillicrap's Algorithm 1 order), so the
+            # critic's trunk on s is recomputed, not reused from the critic step (~1% of an update).
+            # The trunk has no path to the actor, so it runs without autograd; the per-head part
+            # sees detached parameters: the gradient reaches the actor through the actions only.
+            with torch.no_grad():
+                trunk = s.critic.trunk(obs)
+            q_pi = s.critic.heads(trunk, s.actor(obs), detach_params=True)
+            a_loss = actor_loss(q_pi)
+            s.actor_opt.zero_grad(set_to_none=True)
+            a_loss.backward()
+            s.actor_opt.step()
+
+        # Soft target update, one fused call over all parameters: t <- t + tau (w - t).
+        with torch.no_grad():
+            torch._foreach_lerp_(self._targets, self._onlines, cfg.tau)
+        s.num_updates += 1
+
+        metrics = {"critic_loss": c_loss.detach(), "actor_loss": a_loss.detach(), "q_mean": q.detach().mean()}
+        if as_tensors:
+            return metrics
+        return {k: v.item() for k, v in metrics.items()}
+
+    # ------------------------------------------------------------------ acting
+
+    def _obs(self, obs: np.ndarray) -> torch.Tensor:
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
+            raise ValueError(f"obs must have shape (N, {self.obs_dim}), got {obs.shape}")
+        return torch.from_numpy(obs).to(self.device)
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, heads: np.ndarray | int) -> np.ndarray:
+        """Greedy actions, (N, action_dim): row n from head `heads[n]` (or `heads` for all)."""
+        x = self._obs(obs)
+        actor = self.state.actor
+        if np.ndim(heads) == 0:
+            h = int(heads)
+            if not 0 <= h < self.num_heads:
+                raise ValueError(f"head {h} out of range [0, {self.num_heads})")
+            # One head for all rows: that head's slices of the stacked weights, no gather.
+            h2 = actor.torso(x)
+            h3 = torch.tanh(torch.nn.functional.linear(h2, actor.w3[h], actor.b3[h]))
+            a = torch.tanh(torch.nn.functional.linear(h3, actor.w4[h], actor.b4[h]))
+        else:
+            idx = np.asarray(heads).reshape(-1)
+            if len(idx) != len(x):
+                raise ValueError(f"heads must have one entry per row ({len(x)}), got {len(idx)}")
+            if len(idx) and (idx.min() < 0 or idx.max() >= self.num_heads):
+                raise ValueError(f"heads must be in [0, {self.num_heads}), got {idx.min()}..{idx.max()}")
+            if len(idx) and (idx == idx[0]).all():
+                return self.act(obs, int(idx[0]))
+            # Gathering the rows' head weights reads less memory than computing all K heads.
+            a = actor.forward_heads(x, torch.as_tensor(idx, dtype=torch.long, device=self.device))
+        return a.float().cpu().numpy()
+
+    @torch.inference_mode()
+    def q_values(self, obs: np.ndarray) -> np.ndarray:
+        """(N, K): `Q_i(s, mu_i(s))`, each head's critic at its own greedy action."""
+        x = self._obs(obs)
+        s = self.state
+        return s.critic(x, s.actor(x)).float().cpu().numpy()
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state_dict(self) -> dict[str, Any]:
+        """Networks, targets, optimisers and the update count (tensors are references: save or
+        deep-copy before updating further)."""
+        s = self.state
+        return {
+            "sizes": (self.obs_dim, self.action_dim, self.num_heads),
+            "config": dataclasses.asdict(self.config),
+            "actor": s.actor.state_dict(),
+            "critic": s.critic.state_dict(),
+            "target_actor": s.target_actor.state_dict(),
+            "target_critic": s.target_critic.state_dict(),
+            "actor_opt": s.actor_opt.state_dict(),
+            "critic_opt": s.critic_opt.state_dict(),
+            "num_updates": s.num_updates,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore `state_dict()`; a state for other sizes raises ValueError."""
+        sizes = tuple(int(x) for x in state["sizes"])
+        if sizes != (self.obs_dim, self.action_dim, self.num_heads):
+            raise ValueError(f"Learner state is for (obs_dim, action_dim, num_heads) = {sizes}, "
+                             f"this learner has {(self.obs_dim, self.action_dim, self.num_heads)}")
+        s = self.state
+        for name in ("actor", "critic", "target_actor", "target_critic", "actor_opt", "critic_opt"):
+            getattr(s, name).load_state_dict(state[name])
+        s.num_updates = int(state["num_updates"])

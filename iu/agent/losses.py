@@ -1,0 +1,43 @@
+"""The IU losses, as the paper's equations (Cabi et al. 2017, section 2). Pure functions.
+
+Shapes: B transitions, K heads (tasks). Gradients of these losses give the paper's updates up to
+a constant factor per loss (which Adam does not see).
+"""
+
+from __future__ import annotations
+
+import torch
+
+
+def td_target(rewards: torch.Tensor, next_q_target: torch.Tensor, discount_mask: torch.Tensor,
+              gamma: float) -> torch.Tensor:
+    """`y_j^i = r_j^i + gamma * m_j * Q'_i(s_{j+1}, mu'_i(s_{j+1}))`, (B, K) (eq. 2).
+
+    `discount_mask` m_j is 0 after a true terminal and 1 otherwise, including a time-limit
+    truncation, which bootstraps. Shape (B,) or (B, 1): one per transition, shared by the heads.
+    """
+    return rewards + gamma * discount_mask.reshape(-1, 1) * next_q_target
+
+
+def critic_loss(q: torch.Tensor, rewards: torch.Tensor, next_q_target: torch.Tensor,
+                discount_mask: torch.Tensor, gamma: float) -> torch.Tensor:
+    """`(1/B) sum_j sum_i (delta_j^i)^2` (eq. 2-3).
+
+    `q` (B, K) is every head's critic at the same replayed action `Q_i(s_j, a_j)`; `rewards`
+    (B, K) holds head i's own reward in column i; `next_q_target` (B, K) is
+    `Q'_i(s_{j+1}, mu'_i(s_{j+1}))` from the target networks (no gradient flows into it).
+    """
+    # eq. 2: delta_j^i = r_j^i + gamma Q'_i(s_{j+1}, mu'_i(s_{j+1})) - Q_i(s_j, a_j)
+    delta = td_target(rewards, next_q_target.detach(), discount_mask, gamma) - q
+    # eq. 3: w <- w + alpha sum_j sum_i delta_j^i grad_w Q_i, the descent direction of this loss
+    return delta.square().sum(dim=1).mean()
+
+
+def actor_loss(q_at_own_actions: torch.Tensor) -> torch.Tensor:
+    """`-(1/B) sum_j sum_i Q_i(s_j, mu_i(s_j))` (eq. 4).
+
+    `q_at_own_actions` (B, K): head i's critic at head i's own action. Its gradient wrt the actor
+    is `-(1/B) sum_j sum_i grad_theta mu_i(s_j) grad_a Q_i(s_j, a)|_{a = mu_i(s_j)}`; the
+    caller must keep this loss's gradient away from the critic's parameters.
+    """
+    return -q_at_own_actions.sum(dim=1).mean()

@@ -1,0 +1,270 @@
+"""The IU actor and critic (paper Figure 1) with all K heads as stacked weight tensors.
+
+Every per-head weight is one tensor with a leading head axis, in `F.linear` layout
+(`(K, out, in)`), so that the heads are computed by one wide matmul (when all heads read the
+same input) or one batched matmul, never by a Python loop over heads. `iu.agent.reference`
+computes the same functions head by head; the tests hold the two equal.
+
+Initialisation (Lillicrap et al. 2016, Appendix A): output layers U(-3e-3, 3e-3), every other
+layer U(-1/sqrt(f), 1/sqrt(f)) with f the fan-in of that head's own layer (weights and biases).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+
+import torch
+from torch import nn
+import torch.nn.functional as F
+
+FINAL_INIT = 3e-3
+
+
+@contextlib.contextmanager
+def matmul_precision(precision: str):
+    """"bfloat16": fp32 matmuls run on bf16 inputs with fp32 accumulation (oneDNN, AMX on CPUs
+    that have it); "float32": full precision. Restores the previous setting on exit."""
+    backend = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
+    if backend is None or not hasattr(backend, "fp32_precision"):
+        yield  # this torch cannot: stay in float32
+        return
+    previous = backend.fp32_precision
+    backend.fp32_precision = "bf16" if precision == "bfloat16" else "ieee"
+    try:
+        yield
+    finally:
+        backend.fp32_precision = previous
+
+
+def _uniform(shape: tuple[int, ...], bound: float, generator: torch.Generator | None) -> nn.Parameter:
+    # Drawn on the CPU from the learner's own generator, so init is identical on every device.
+    u = torch.rand(shape, generator=generator, dtype=torch.float32)
+    return nn.Parameter(u.mul_(2.0 * bound).sub_(bound))
+
+
+class Actor(nn.Module):
+    """`mu_i(s)` for K heads: shared `tanh(W1 s + b1)`, `tanh(W2 . + b2)`, then per head
+    `tanh(W3_i . + b3_i)` and `tanh(W4_i . + b4_i)` (the action, in [-1, 1])."""
+
+    def __init__(self, obs_dim: int, action_dim: int, num_heads: int, hidden: int = 200,
+                 generator: torch.Generator | None = None):
+        super().__init__()
+        if min(obs_dim, action_dim, num_heads, hidden) < 1:
+            raise ValueError("Actor sizes must be positive")
+        self.obs_dim, self.action_dim, self.num_heads, self.hidden = obs_dim, action_dim, num_heads, hidden
+        K, H, A = num_heads, hidden, action_dim
+        b_in, b_h = 1 / math.sqrt(obs_dim), 1 / math.sqrt(H)
+        self.w1 = _uniform((H, obs_dim), b_in, generator)
+        self.b1 = _uniform((H,), b_in, generator)
+        self.w2 = _uniform((H, H), b_h, generator)
+        self.b2 = _uniform((H,), b_h, generator)
+        self.w3 = _uniform((K, H, H), b_h, generator)
+        self.b3 = _uniform((K, H), b_h, generator)
+        self.w4 = _uniform((K, A, H), FINAL_INIT, generator)
+        self.b4 = _uniform((K, A), FINAL_INIT, generator)
+
+    def torso(self, obs: torch.Tensor) -> torch.Tensor:
+        """The shared features `h2(s)`, (B, H)."""
+        h1 = torch.tanh(F.linear(obs, self.w1, self.b1))
+        return torch.tanh(F.linear(h1, self.w2, self.b2))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """Actions of every head, (B, K, A) (a permuted view of a head-major (K, A, B) tensor)."""
+        actions = _ActorHeads.apply(self.torso(obs), self.w3, self.b3, self.w4, self.b4)
+        return actions.permute(2, 0, 1)
+
+    def forward_heads(self, obs: torch.Tensor, heads: torch.Tensor) -> torch.Tensor:
+        """The action of head `heads[n]` for row n, (N, A); computes only those heads."""
+        h2 = self.torso(obs)
+        w3, b3, w4, b4 = self.w3[heads], self.b3[heads], self.w4[heads], self.b4[heads]
+        h3 = torch.tanh(torch.baddbmm(b3.unsqueeze(1), h2.unsqueeze(1), w3.transpose(1, 2)))
+        return torch.tanh(torch.baddbmm(b4.unsqueeze(1), h3, w4.transpose(1, 2))).squeeze(1)
+
+
+class Critic(nn.Module):
+    """`Q_i(s, a_i)` for K heads. Shared `h1 = tanh(W1 s + b1)`; then per `form`:
+
+    - "preactivation": `h_i = tanh(W2 h1 + U_i a_i + c_i)`, `Q_i = v_i . h_i + d_i`
+      (head i's second layer has fan-in H + A, as Lillicrap's critic with the action entering
+      the second layer);
+    - "additive": `Q_i = v_i . (tanh(W2 h1 + b2) + tanh(U_i a_i + c_i)) + d_i` (the paper's
+      figure literally; `U_i` is its own layer of fan-in A).
+    """
+
+    def __init__(self, obs_dim: int, action_dim: int, num_heads: int, hidden: int = 400,
+                 form: str = "preactivation", generator: torch.Generator | None = None):
+        super().__init__()
+        if form not in ("preactivation", "additive"):
+            raise ValueError(f"Critic form must be 'preactivation' or 'additive', got {form!r}")
+        if min(obs_dim, action_dim, num_heads, hidden) < 1:
+            raise ValueError("Critic sizes must be positive")
+        self.obs_dim, self.action_dim, self.num_heads, self.hidden = obs_dim, action_dim, num_heads, hidden
+        self.form = form
+        K, H, A = num_heads, hidden, action_dim
+        b_in = 1 / math.sqrt(obs_dim)
+        self.w1 = _uniform((H, obs_dim), b_in, generator)
+        self.b1 = _uniform((H,), b_in, generator)
+        if form == "preactivation":
+            b2 = 1 / math.sqrt(H + A)
+            self.w2 = _uniform((H, H), b2, generator)
+            self.b2 = None  # the per-head c_i is this layer's bias
+            self.u = _uniform((K, H, A), b2, generator)
+            self.c = _uniform((K, H), b2, generator)
+        else:
+            b2, b_a = 1 / math.sqrt(H), 1 / math.sqrt(A)
+            self.w2 = _uniform((H, H), b2, generator)
+            self.b2 = _uniform((H,), b2, generator)
+            self.u = _uniform((K, H, A), b_a, generator)
+            self.c = _uniform((K, H), b_a, generator)
+        self.v = _uniform((K, H), FINAL_INIT, generator)
+        self.d = _uniform((K,), FINAL_INIT, generator)
+
+    def weight_matrices(self) -> list[nn.Parameter]:
+        """The parameters under L2 weight decay (weights, not biases)."""
+        return [self.w1, self.w2, self.u, self.v]
+
+    def trunk(self, obs: torch.Tensor) -> torch.Tensor:
+        """The state-only part of the second layer, (B, H): `W2 h1(s)` ("preactivation") or
+        `tanh(W2 h1(s) + b2)` ("additive")."""
+        h1 = torch.tanh(F.linear(obs, self.w1, self.b1))
+        if self.form == "preactivation":
+            return F.linear(h1, self.w2)
+        return torch.tanh(F.linear(h1, self.w2, self.b2))
+
+    def heads(self, trunk: torch.Tensor, action: torch.Tensor, *, detach_params: bool = False) -> torch.Tensor:
+        """Q of every head, (B, K), from `trunk(s)` and the action: (B, A), one action for all
+        heads (the replayed action), or (B, K, A), one action per head. `detach_params` cuts
+        the gradient to this layer's parameters (the actor loss differentiates wrt the action
+        only)."""
+        params = (self.u, self.c, self.v, self.d)
+        if detach_params:
+            params = tuple(p.detach() for p in params)
+        return _CriticHeads.apply(trunk, action, *params, self.form == "additive")
+
+    def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """Q of every head, (B, K); `action` is (B, A) or (B, K, A)."""
+        return self.heads(self.trunk(obs), action)
+
+
+# ---------------------------------------------------------------------------------------------
+# The per-head parts as autograd Functions with hand-written backward passes.
+#
+# Why: at K = 43 the per-head tensors ((B, K, 200) in the actor, (B, K, 400) in the critic) are
+# larger than the L2 cache, so every elementwise op is a pass through memory; autograd's generic
+# backward of the same graph makes 2-3 times as many passes and copies strided views for the
+# small batched matmuls. Here everything per-head is kept head-major, (K, features, B), so each
+# step is one contiguous matmul / batched matmul or one in-place elementwise pass (the matmul
+# orientations were chosen by measurement: MKL's speed differs by 2-3x between them).
+
+
+class _ActorHeads(torch.autograd.Function):
+    """Layers 3-4 of every head: h3_i = tanh(W3_i h2 + b3_i), mu_i = tanh(W4_i h3_i + b4_i).
+    In: h2 (B, H). Out: actions, head-major (K, A, B)."""
+
+    @staticmethod
+    def forward(ctx, h2, w3, b3, w4, b4):
+        K, H = b3.shape
+        # One wide matmul for all heads (they all read h2): (K*H, H) x (H, B).
+        h3 = torch.addmm(b3.reshape(K * H, 1), w3.reshape(K * H, -1), h2.t()).tanh_().view(K, H, -1)
+        act = torch.baddbmm(b4.unsqueeze(2), w4, h3).tanh_()  # (K, A, H) x (K, H, B)
+        ctx.save_for_backward(h2, w3, w4, h3, act)
+        return act
+
+    @staticmethod
+    def backward(ctx, g_act):
+        h2, w3, w4, h3, act = ctx.saved_tensors
+        K, H, B = h3.shape
+        need = ctx.needs_input_grad
+        g_out = torch.ops.aten.tanh_backward(g_act, act)  # (K, A, B)
+        dw4 = torch.bmm(g_out, h3.transpose(1, 2)) if need[3] else None
+        db4 = g_out.sum(2) if need[4] else None
+        g3 = torch.bmm(w4.transpose(1, 2), g_out)  # (K, H, B)
+        torch.ops.aten.tanh_backward.grad_input(g3, h3, grad_input=g3)
+        g3 = g3.view(K * H, B)
+        dh2 = torch.mm(g3.t(), w3.reshape(K * H, -1)) if need[0] else None
+        dw3 = torch.mm(g3, h2).view_as(w3) if need[1] else None
+        db3 = g3.sum(1).view(K, H) if need[2] else None
+        return dh2, dw3, db3, dw4, db4
+
+
+def _with_ones(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """`x` with a row of ones appended along `dim` (the bias input of an augmented matmul)."""
+    shape = list(x.shape)
+    shape[dim] = 1
+    return torch.cat([x, x.new_ones(shape)], dim)
+
+
+class _CriticHeads(torch.autograd.Function):
+    """The critic's per-head part, Q (B, K), from the trunk z (B, H) and the action (B, A) or
+    (B, K, A). Pre-activation form: Q_i = v_i . tanh(z + U_i a_i + c_i) + d_i; additive form:
+    Q_i = v_i . (z + tanh(U_i a_i + c_i)) + d_i, with z = tanh(W2 h1 + b2) already applied."""
+
+    @staticmethod
+    def forward(ctx, z, action, u, c, v, d, additive):
+        with matmul_precision("float32"):  # Q itself stays in full precision
+            return _CriticHeads._forward(ctx, z, action, u, c, v, d, additive)
+
+    @staticmethod
+    def _forward(ctx, z, action, u, c, v, d, additive):
+        K, H, A = u.shape
+        B = z.shape[0]
+        if action.dim() == 2:
+            a_t = action.t()  # (A, B)
+            pre = torch.addmm(c.view(K * H, 1), u.view(K * H, A), a_t).view(K, H, B)
+        else:
+            a_t = action.permute(1, 2, 0)  # (K, A, B); contiguous when it comes from the Actor
+            pre = torch.baddbmm(c.unsqueeze(2), u, a_t)
+        if not additive:
+            pre.add_(z.t().contiguous())  # contiguous: a strided broadcast add is 5x slower
+        h = pre.tanh_()  # (K, H, B)
+        q = torch.baddbmm(d.view(K, 1, 1), v.unsqueeze(1), h).view(K, B)
+        if additive:
+            q.addmm_(v, z.t())  # + v_i . z
+        ctx.save_for_backward(z, a_t, u, v, h)
+        ctx.additive = additive
+        return q.t()
+
+    @staticmethod
+    def backward(ctx, gq):
+        with matmul_precision("float32"):
+            return _CriticHeads._backward(ctx, gq)
+
+    @staticmethod
+    def _backward(ctx, gq):
+        z, a_t, u, v, h = ctx.saved_tensors
+        K, H, B = h.shape
+        A = u.shape[2]
+        need = ctx.needs_input_grad
+        g = gq.t().contiguous()  # (K, B)
+        dv = torch.bmm(g.unsqueeze(1), h.transpose(1, 2)).view(K, H) if need[4] else None
+        dd = g.sum(1) if need[5] else None
+        dz = None
+        if ctx.additive:
+            if need[4]:
+                dv.addmm_(g, z)
+            if need[0]:
+                dz = torch.mm(gq, v)
+        dpre = torch.mul(v.unsqueeze(2), g.unsqueeze(1))  # (K, H, B)
+        torch.ops.aten.tanh_backward.grad_input(dpre, h, grad_input=dpre)
+        if need[0] and not ctx.additive:
+            dz = dpre.sum(0).t()
+        du = dc = da = None
+        # dU and dc in one pass over dpre: the action with a row of ones appended.
+        a1 = _with_ones(a_t, a_t.dim() - 2)  # (A+1, B) or (K, A+1, B)
+        if a_t.dim() == 2:
+            flat = dpre.view(K * H, B)
+            if need[2] or need[3]:
+                duc = torch.mm(a1, flat.t())  # (A+1, K*H)
+                du = duc[:A].t().reshape(K, H, A) if need[2] else None
+                dc = duc[A].view(K, H) if need[3] else None
+            if need[1]:
+                da = torch.mm(flat.t(), u.reshape(K * H, A))
+        else:
+            if need[2] or need[3]:
+                duc = torch.bmm(a1, dpre.transpose(1, 2))  # (K, A+1, H)
+                du = duc[:, :A].transpose(1, 2).contiguous() if need[2] else None
+                dc = duc[:, A].contiguous() if need[3] else None
+            if need[1]:
+                da = torch.bmm(u.transpose(1, 2), dpre).permute(2, 0, 1)  # (B, K, A)
+        return dz, da, du, dc, dv, dd, None

@@ -1,0 +1,81 @@
+"""A slow, obviously-correct reference: the same networks computed head by head.
+
+Each head's output uses plain `F.linear` on that head's slice of the stacked weights, in a
+Python loop. Used by the tests (the batched networks and learner must agree with it) and by
+`bench.learner_speed` (the per-head-loop baseline). Not for training.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import torch
+import torch.nn.functional as F
+
+from iu.agent.config import AgentConfig
+from iu.agent.losses import actor_loss, critic_loss
+from iu.agent.networks import Actor, Critic
+from iu.agent.replay import Batch
+
+
+def actor_forward(actor: Actor, obs: torch.Tensor) -> torch.Tensor:
+    """(B, K, A), head by head."""
+    h1 = torch.tanh(F.linear(obs, actor.w1, actor.b1))
+    h2 = torch.tanh(F.linear(h1, actor.w2, actor.b2))
+    outs = []
+    for i in range(actor.num_heads):
+        h3 = torch.tanh(F.linear(h2, actor.w3[i], actor.b3[i]))
+        outs.append(torch.tanh(F.linear(h3, actor.w4[i], actor.b4[i])))
+    return torch.stack(outs, dim=1)
+
+
+def critic_forward(critic: Critic, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+    """(B, K), head by head; `action` (B, A) for every head or (B, K, A) one per head."""
+    h1 = torch.tanh(F.linear(obs, critic.w1, critic.b1))
+    qs = []
+    for i in range(critic.num_heads):
+        a = action if action.dim() == 2 else action[:, i]
+        if critic.form == "preactivation":
+            h = torch.tanh(F.linear(h1, critic.w2) + F.linear(a, critic.u[i], critic.c[i]))
+        else:
+            h = torch.tanh(F.linear(h1, critic.w2, critic.b2)) + torch.tanh(F.linear(a, critic.u[i], critic.c[i]))
+        qs.append(F.linear(h, critic.v[i].unsqueeze(0), critic.d[i].unsqueeze(0)).squeeze(1))
+    return torch.stack(qs, dim=1)
+
+
+class ReferenceLearner:
+    """The update of `iu.agent.learner.Learner`, written the plain way: per-head loops, default
+    (per-parameter) Adam, the actor loss backpropagated into everything (the critic's gradients
+    are discarded by its next `zero_grad`), a per-parameter soft update loop."""
+
+    def __init__(self, config: AgentConfig, actor: Actor, critic: Critic):
+        self.config = config
+        self.actor, self.critic = copy.deepcopy(actor), copy.deepcopy(critic)
+        self.target_actor, self.target_critic = copy.deepcopy(actor), copy.deepcopy(critic)
+        weights = {id(p) for p in self.critic.weight_matrices()}
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=config.actor_lr, foreach=False)
+        self.critic_opt = torch.optim.Adam([
+            {"params": [p for p in self.critic.parameters() if id(p) in weights], "weight_decay": config.critic_l2},
+            {"params": [p for p in self.critic.parameters() if id(p) not in weights], "weight_decay": 0.0},
+        ], lr=config.critic_lr, foreach=False)
+
+    def update(self, batch: Batch) -> dict[str, float]:
+        cfg = self.config
+        obs, action, rewards, next_obs, terminal = batch
+        with torch.no_grad():
+            next_q = critic_forward(self.target_critic, next_obs, actor_forward(self.target_actor, next_obs))
+        c_loss = critic_loss(critic_forward(self.critic, obs, action), rewards, next_q, 1.0 - terminal, cfg.gamma)
+        self.critic_opt.zero_grad()
+        c_loss.backward()
+        self.critic_opt.step()
+
+        a_loss = actor_loss(critic_forward(self.critic, obs, actor_forward(self.actor, obs)))
+        self.actor_opt.zero_grad()
+        a_loss.backward()
+        self.actor_opt.step()
+
+        with torch.no_grad():
+            for net, target in ((self.actor, self.target_actor), (self.critic, self.target_critic)):
+                for p, t in zip(net.parameters(), target.parameters()):
+                    t.mul_(1.0 - cfg.tau).add_(cfg.tau * p)
+        return {"critic_loss": c_loss.item(), "actor_loss": a_loss.item()}

@@ -1,0 +1,322 @@
+"""iu.agent: networks (batched heads vs a per-head reference), losses (eq. 2-4), learner."""
+
+import copy
+import io
+
+import numpy as np
+import pytest
+import torch
+
+from iu.agent import AgentConfig, Batch, Learner, actor_loss, critic_loss
+from iu.agent.networks import Actor, Critic
+from iu.agent.reference import ReferenceLearner, actor_forward, critic_forward
+
+OBS, ACT = 8, 2
+FORMS = ("preactivation", "additive")
+
+
+def _gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+def _batch(B, K, seed=1, terminal_every=0, obs_dim=OBS):
+    g = _gen(seed)
+    term = torch.zeros(B)
+    if terminal_every:
+        term[::terminal_every] = 1.0
+    return Batch(torch.randn(B, obs_dim, generator=g), torch.rand(B, ACT, generator=g) * 2 - 1,
+                 torch.rand(B, K, generator=g), torch.randn(B, obs_dim, generator=g), term)
+
+
+def _max_diff(a, b):
+    return max((x - y).abs().max().item() for x, y in zip(a, b))
+
+
+# ---------------------------------------------------------------- networks
+
+
+@pytest.mark.parametrize("K", [1, 18, 43])
+@pytest.mark.parametrize("form", FORMS)
+def test_shapes(K, form):
+    actor = Actor(OBS, ACT, K, 200, generator=_gen())
+    critic = Critic(OBS, ACT, K, 400, form, generator=_gen())
+    obs = torch.randn(5, OBS)
+    a = actor(obs)
+    assert a.shape == (5, K, ACT) and a.abs().max() <= 1.0
+    assert critic(obs, a).shape == (5, K)
+    assert critic(obs, a[:, 0]).shape == (5, K)  # one action broadcast to every head
+    assert actor.forward_heads(obs, torch.tensor([0, K - 1, 0, 0, K - 1])).shape == (5, ACT)
+
+
+def test_init_ranges():
+    actor = Actor(OBS, ACT, 3, 200, generator=_gen())
+    critic = Critic(OBS, ACT, 3, 400, "preactivation", generator=_gen())
+    assert actor.w4.abs().max() <= 3e-3 and critic.v.abs().max() <= 3e-3 and critic.d.abs().max() <= 3e-3
+    assert actor.w1.abs().max() <= 1 / np.sqrt(OBS) and actor.w1.abs().max() > 0.5 / np.sqrt(OBS)
+    assert actor.w3.abs().max() <= 1 / np.sqrt(200) and actor.w3.abs().max() > 0.9 / np.sqrt(200)
+    assert critic.u.abs().max() <= 1 / np.sqrt(402)
+    additive = Critic(OBS, ACT, 3, 400, "additive", generator=_gen())
+    assert additive.u.abs().max() > 0.5 and additive.u.abs().max() <= 1 / np.sqrt(ACT)
+
+
+@pytest.mark.parametrize("K", [1, 18, 43])
+@pytest.mark.parametrize("form", FORMS)
+def test_batched_heads_match_per_head_reference(K, form):
+    """Outputs and gradients (wrt every parameter and the inputs) equal a per-head loop."""
+    actor = Actor(OBS, ACT, K, 32, generator=_gen())
+    critic = Critic(OBS, ACT, K, 48, form, generator=_gen(1))
+    obs = torch.randn(6, OBS, generator=_gen(2)).requires_grad_()
+    replayed = (torch.rand(6, ACT, generator=_gen(3)) * 2 - 1).requires_grad_()
+    w = torch.randn(6, K, generator=_gen(4))
+
+    def outputs(fa, fc):
+        a = fa(actor, obs)
+        return a, fc(critic, obs, a), fc(critic, obs, replayed)
+
+    fast = outputs(lambda m, x: m(x), lambda m, x, a: m(x, a))
+    ref = outputs(actor_forward, critic_forward)
+    params = [obs, replayed, *actor.parameters(), *critic.parameters()]
+    for f, r in zip(fast, ref):
+        torch.testing.assert_close(f, r, rtol=1e-5, atol=1e-6)
+    # One scalar through all three outputs, so every parameter gets a gradient.
+    def scalar(outs):
+        return (outs[0] ** 2).sum() + (outs[1] * w).sum() + (outs[2] * w).sum()
+    g_fast = torch.autograd.grad(scalar(fast), params)
+    g_ref = torch.autograd.grad(scalar(ref), params)
+    for gf, gr in zip(g_fast, g_ref):
+        torch.testing.assert_close(gf, gr, rtol=1e-4, atol=1e-6)
+
+
+@pytest.mark.parametrize("form", FORMS)
+def test_head_functions_gradcheck(form):
+    """The hand-written backward passes against finite differences (float64)."""
+    from iu.agent.networks import _ActorHeads, _CriticHeads
+
+    g = _gen(8)
+    K, H, A, B = 3, 5, 2, 4
+    r = lambda *shape: torch.randn(*shape, generator=g, dtype=torch.float64).requires_grad_()
+    assert torch.autograd.gradcheck(_ActorHeads.apply, (r(B, H), r(K, H, H), r(K, H), r(K, A, H), r(K, A)))
+    for action in (r(B, A), r(B, K, A)):
+        args = (r(B, H), action, r(K, H, A), r(K, H), r(K, H), r(K), form == "additive")
+        assert torch.autograd.gradcheck(_CriticHeads.apply, args)
+
+
+def test_forward_heads_matches_forward():
+    actor = Actor(OBS, ACT, 7, 32, generator=_gen())
+    obs = torch.randn(9, OBS)
+    heads = torch.tensor([0, 6, 3, 3, 1, 0, 2, 5, 4])
+    torch.testing.assert_close(actor.forward_heads(obs, heads), actor(obs)[torch.arange(9), heads])
+
+
+def test_additive_critic_is_separable():
+    """The literal form: dQ/da does not depend on the state; the default form's does."""
+    a = torch.tensor([[0.3, -0.5]]).requires_grad_()
+
+    def action_grad(critic, obs):
+        return torch.autograd.grad(critic(obs, a).sum(), a)[0]
+
+    s1, s2 = torch.randn(1, OBS, generator=_gen(5)), torch.randn(1, OBS, generator=_gen(6))
+    additive = Critic(OBS, ACT, 3, 64, "additive", generator=_gen())
+    torch.testing.assert_close(action_grad(additive, s1), action_grad(additive, s2), rtol=1e-6, atol=1e-9)
+    pre = Critic(OBS, ACT, 3, 64, "preactivation", generator=_gen())
+    assert not torch.allclose(action_grad(pre, s1), action_grad(pre, s2), rtol=1e-3, atol=0)
+
+
+# ---------------------------------------------------------------- losses
+
+
+def test_losses_match_equations():
+    """eq. 2-3 and eq. 4 by hand on a tiny case (2 transitions, 3 heads, one terminal)."""
+    q = np.array([[0.5, -1.0, 2.0], [0.0, 0.25, 1.0]])
+    r = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 1.0]])
+    q_next = np.array([[2.0, 3.0, -1.0], [4.0, 5.0, 6.0]])
+    terminal = np.array([0.0, 1.0])
+    gamma = 0.9
+    expected = 0.0
+    for j in range(2):
+        for i in range(3):
+            delta = r[j, i] + gamma * (1 - terminal[j]) * q_next[j, i] - q[j, i]  # eq. 2
+            expected += delta ** 2 / 2  # summed over heads, mean over the batch
+    t = lambda x: torch.tensor(x, dtype=torch.float64)
+    got = critic_loss(t(q), t(r), t(q_next), 1 - t(terminal), gamma).item()
+    assert got == pytest.approx(expected, rel=1e-12)
+    assert actor_loss(t(q)).item() == pytest.approx(-q.sum() / 2, rel=1e-12)
+
+
+def test_critic_loss_gradient_is_td_error():
+    """d loss / d Q_i(s_j, a_j) = -2 delta_j^i / B, and no gradient reaches the target."""
+    q = torch.tensor([[0.5, -1.0]], requires_grad=True)
+    q_next = torch.tensor([[1.0, 2.0]], requires_grad=True)
+    loss = critic_loss(q, torch.tensor([[1.0, 0.0]]), q_next, torch.ones(1), 0.5)
+    gq, gn = torch.autograd.grad(loss, [q, q_next], allow_unused=True)
+    delta = torch.tensor([[1.0 + 0.5 - 0.5, 0.0 + 1.0 + 1.0]])
+    torch.testing.assert_close(gq, -2 * delta)
+    assert gn is None or torch.all(gn == 0)
+
+
+# ---------------------------------------------------------------- learner
+
+
+def _small_config(**kw):
+    return AgentConfig(actor_hidden=32, critic_hidden=48, **kw)
+
+
+@pytest.mark.parametrize("K,form", [(1, "preactivation"), (5, "preactivation"), (5, "additive"), (18, "preactivation")])
+def test_update_matches_reference_update(K, form):
+    """Same init, same batches: the learner and the per-head-loop, plain-Adam reference agree."""
+    cfg = _small_config(critic_form=form, tau=0.05)
+    learner = Learner(cfg, OBS, ACT, K, seed=3)
+    ref = ReferenceLearner(cfg, learner.state.actor, learner.state.critic)
+    for step in range(4):
+        batch = _batch(16, K, seed=step, terminal_every=5)
+        m = learner.update(batch)
+        mr = ref.update(batch)
+        assert m["critic_loss"] == pytest.approx(mr["critic_loss"], rel=1e-5)
+        assert m["actor_loss"] == pytest.approx(mr["actor_loss"], rel=1e-5, abs=1e-7)
+    s = learner.state
+    for net, rnet in ((s.actor, ref.actor), (s.critic, ref.critic),
+                      (s.target_actor, ref.target_actor), (s.target_critic, ref.target_critic)):
+        assert _max_diff(net.parameters(), rnet.parameters()) < 1e-5
+    assert s.num_updates == 4
+
+
+def test_actor_loss_does_not_touch_critic():
+    """After an update the critic's gradients are exactly the critic loss's (eq. 2-3): the actor
+    loss (eq. 4), backpropagated after them, added nothing."""
+    learner = Learner(_small_config(), OBS, ACT, 3, seed=0)
+    s = learner.state
+    batch = _batch(8, 3)
+    with torch.no_grad():
+        next_q = s.target_critic(batch.next_obs, s.target_actor(batch.next_obs))
+    critic = copy.deepcopy(s.critic)
+    loss = critic_loss(critic(batch.obs, batch.action), batch.rewards, next_q, 1 - batch.terminal, 0.99)
+    expected = torch.autograd.grad(loss, list(critic.parameters()))
+    learner.update(batch)
+    for p, g in zip(s.critic.parameters(), expected):
+        torch.testing.assert_close(p.grad, g, rtol=1e-6, atol=1e-9)
+    assert all(p.grad is not None for p in s.actor.parameters())
+
+
+def test_targets_move_by_tau():
+    cfg = _small_config(tau=0.01)
+    learner = Learner(cfg, OBS, ACT, 4, seed=0)
+    s = learner.state
+    before = [p.detach().clone() for p in (*s.target_actor.parameters(), *s.target_critic.parameters())]
+    online0 = [p.detach().clone() for p in (*s.actor.parameters(), *s.critic.parameters())]
+    assert _max_diff(before, online0) == 0.0  # targets start as copies
+    learner.update(_batch(8, 4))
+    after = [*s.target_actor.parameters(), *s.target_critic.parameters()]
+    online = [*s.actor.parameters(), *s.critic.parameters()]
+    for t0, t1, w in zip(before, after, online):
+        torch.testing.assert_close(t1, t0 + 0.01 * (w - t0), rtol=0, atol=1e-7)
+    assert _max_diff(online, online0) > 0  # the online networks did move
+
+
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_each_head_learns_its_own_reward(precision):
+    """Only task j is ever rewarded: Q_j rises, every other head stays near zero."""
+    K, j = 4, 2
+    cfg = _small_config(critic_l2=0.0, gamma=0.5, precision=precision)
+    learner = Learner(cfg, OBS, ACT, K, seed=0)
+    g = _gen(7)
+    obs = torch.randn(64, OBS, generator=g)
+    rewards = torch.zeros(64, K)
+    rewards[:, j] = 1.0
+    for _ in range(150):
+        idx = torch.randint(0, 64, (32,), generator=g)
+        learner.update(Batch(obs[idx], torch.rand(32, ACT, generator=g) * 2 - 1, rewards[idx],
+                             obs[idx].roll(1, 0), torch.zeros(32)))
+    q = learner.q_values(obs.numpy()).mean(axis=0)
+    assert q[j] > 0.8  # true value 1 / (1 - 0.5) = 2
+    assert np.abs(np.delete(q, j)).max() < 0.1
+
+
+def test_act_and_q_values():
+    learner = Learner(_small_config(), OBS, ACT, 5, seed=0)
+    obs = np.random.default_rng(0).standard_normal((6, OBS)).astype(np.float32)
+    with torch.no_grad():
+        all_a = learner.state.actor(torch.from_numpy(obs)).numpy()
+        q = learner.state.critic(torch.from_numpy(obs), torch.from_numpy(all_a)).numpy()
+    np.testing.assert_allclose(learner.act(obs, 3), all_a[:, 3], atol=1e-6)
+    heads = np.array([0, 4, 1, 1, 2, 3])
+    np.testing.assert_allclose(learner.act(obs, heads), all_a[np.arange(6), heads], atol=1e-6)
+    np.testing.assert_allclose(learner.q_values(obs), q, atol=1e-6)
+    assert learner.act(obs, 0).shape == (6, ACT) and learner.act(obs, 0).dtype == np.float32
+    with pytest.raises(ValueError):
+        learner.act(obs, 5)
+    with pytest.raises(ValueError):
+        learner.act(obs[:, :3], 0)
+    with pytest.raises(ValueError):
+        learner.act(obs, np.array([0, 1]))
+
+
+def test_seeded_init_is_deterministic():
+    a, b, c = (Learner(_small_config(), OBS, ACT, 3, seed=s) for s in (0, 0, 1))
+    assert _max_diff(a.state.actor.parameters(), b.state.actor.parameters()) == 0.0
+    assert _max_diff(a.state.critic.parameters(), b.state.critic.parameters()) == 0.0
+    assert _max_diff(a.state.actor.parameters(), c.state.actor.parameters()) > 0
+    batch = _batch(8, 3)
+    assert a.update(batch) == b.update(batch)
+
+
+def test_state_dict_round_trip_gives_identical_updates():
+    cfg = _small_config()
+    a = Learner(cfg, OBS, ACT, 3, seed=0)
+    for i in range(3):
+        a.update(_batch(8, 3, seed=i))
+    buf = io.BytesIO()
+    torch.save(a.state_dict(), buf)
+    buf.seek(0)
+    b = Learner(cfg, OBS, ACT, 3, seed=99)
+    b.load_state_dict(torch.load(buf, weights_only=True))  # plain types and tensors only
+    assert b.state.num_updates == 3
+    for i in range(3, 6):
+        assert a.update(_batch(8, 3, seed=i)) == b.update(_batch(8, 3, seed=i))
+    for net in ("actor", "critic", "target_actor", "target_critic"):
+        assert _max_diff(getattr(a.state, net).parameters(), getattr(b.state, net).parameters()) == 0.0
+    with pytest.raises(ValueError):
+        Learner(cfg, OBS, ACT, 4, seed=0).load_state_dict(a.state_dict())
+
+
+def test_update_as_tensors_and_bfloat16():
+    from iu.agent.networks import matmul_precision
+
+    learner = Learner(_small_config(precision="bfloat16"), OBS, ACT, 3, seed=0)
+    fp32 = Learner(_small_config(), OBS, ACT, 3, seed=0)
+    backend = torch.backends.mkldnn.matmul
+    before = backend.fp32_precision
+    for i in range(5):
+        m = learner.update(_batch(16, 3, seed=i), as_tensors=True)
+        m32 = fp32.update(_batch(16, 3, seed=i))
+    assert backend.fp32_precision == before  # restored after every update
+    assert set(m) == {"critic_loss", "actor_loss", "q_mean"}
+    assert all(isinstance(v, torch.Tensor) and v.dim() == 0 and torch.isfinite(v) for v in m.values())
+    assert all(p.dtype == torch.float32 for p in learner.state.actor.parameters())
+    # bf16-rounded matmul inputs: close to, not equal to, the float32 learner.
+    assert m["critic_loss"].item() == pytest.approx(m32["critic_loss"], rel=0.05)
+    with matmul_precision("bfloat16"):
+        assert backend.fp32_precision in ("bf16", before)  # "bf16" where this torch supports it
+    assert backend.fp32_precision == before
+
+
+# ---------------------------------------------------------------- config
+
+
+@pytest.mark.parametrize("field,value", [
+    ("actor_hidden", 0), ("critic_hidden", -1), ("critic_form", "concat"), ("actor_lr", 0.0),
+    ("critic_lr", float("nan")), ("critic_l2", -1e-3), ("gamma", 1.5), ("tau", 0.0), ("tau", 2.0),
+    ("batch_size", 0), ("replay_size", 10), ("ou_theta", -0.1), ("ou_sigma", float("inf")),
+    ("warmup", -1), ("updates_per_step", 0), ("device", "tpu9"), ("precision", "float16"),
+    ("actor_hidden", 2.5), ("batch_size", True),
+])
+def test_bad_config_raises_value_error_naming_the_field(field, value):
+    with pytest.raises(ValueError, match=field if field != "replay_size" else "replay_size"):
+        AgentConfig(**{field: value})
+
+
+def test_config_defaults_are_lillicrap():
+    c = AgentConfig()
+    assert (c.actor_hidden, c.critic_hidden, c.critic_form) == (200, 400, "preactivation")
+    assert (c.actor_lr, c.critic_lr, c.critic_l2, c.gamma, c.tau) == (1e-4, 1e-3, 1e-2, 0.99, 1e-3)
+    assert (c.batch_size, c.replay_size, c.ou_theta, c.ou_sigma) == (64, 1_000_000, 0.15, 0.2)
+    assert c.precision == "float32" and c.device == "cpu" and c.updates_per_step == 1

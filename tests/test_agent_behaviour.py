@@ -1,0 +1,118 @@
+"""iu.agent.behaviour: OU noise statistics and the head schedules."""
+
+import numpy as np
+import pytest
+
+from iu.agent import SCHEDULES, OrnsteinUhlenbeck, make_schedule
+
+
+def test_ou_mean_reversion_without_noise():
+    ou = OrnsteinUhlenbeck(2, theta=0.15, sigma=0.0, rng=0)
+    ou.x[:] = [1.0, -2.0]
+    for _ in range(10):
+        x = ou.sample()
+    np.testing.assert_allclose(x, np.array([1.0, -2.0]) * 0.85 ** 10, rtol=1e-6)
+    ou.reset()
+    assert np.all(ou.x == 0)
+
+
+def test_ou_stationary_statistics():
+    """Discrete OU: mean 0, variance sigma^2 / (1 - (1 - theta)^2), lag-1 autocorrelation 1 - theta."""
+    ou = OrnsteinUhlenbeck(2, theta=0.15, sigma=0.2, rng=1)
+    xs = np.array([ou.sample() for _ in range(40_000)])[1000:]
+    var = 0.2 ** 2 / (1 - 0.85 ** 2)
+    assert np.abs(xs.mean(axis=0)).max() < 0.05
+    np.testing.assert_allclose(xs.var(axis=0), var, rtol=0.1)
+    lag1 = np.mean(xs[1:] * xs[:-1], axis=0) / xs.var(axis=0)
+    np.testing.assert_allclose(lag1, 0.85, atol=0.02)
+    assert xs.dtype == np.float32 and xs.shape[1] == 2
+
+
+def test_ou_state_round_trip():
+    a = OrnsteinUhlenbeck(2, rng=3)
+    for _ in range(5):
+        a.sample()
+    b = OrnsteinUhlenbeck(2, rng=4)
+    b.load_state_dict(a.state_dict())
+    np.testing.assert_array_equal([a.sample() for _ in range(3)], [b.sample() for _ in range(3)])
+
+
+def _episode(schedule, rewards_per_step, learner=None, obs=None):
+    heads = [schedule.start_episode(obs, learner)]
+    for r in rewards_per_step:
+        heads.append(schedule.step(np.asarray(r, dtype=np.float32)))
+    return heads
+
+
+def test_fixed_follows_the_intentional_head():
+    s = make_schedule("fixed", 5, 3, rng=0)
+    assert set(_episode(s, np.ones((20, 5)))) == {3}
+
+
+def test_random_episode_one_head_per_episode_uniform():
+    s = make_schedule("random-episode", 4, 0, rng=0)
+    firsts = []
+    for _ in range(400):
+        heads = _episode(s, np.ones((5, 4)))
+        assert len(set(heads)) == 1
+        firsts.append(heads[0])
+    assert np.bincount(firsts, minlength=4).min() > 70
+
+
+def test_switch_on_success():
+    s = make_schedule("switch-on-success", 4, 2, rng=0)
+    assert s.start_episode() == 2
+    assert s.step(np.array([1.0, 1.0, 0.0, 1.0])) == 2  # only the followed head's reward counts
+    new = s.step(np.array([0.0, 0.0, 0.5, 0.0]))
+    assert new != 2  # success: switch to another head
+    assert s.step(np.zeros(4)) == new
+    assert s.start_episode() == 2  # every episode starts on the intentional head
+    draws = [make_schedule("switch-on-success", 4, 2, rng=i).step(np.array([0, 0, 1.0, 0])) for i in range(300)]
+    assert set(draws) == {0, 1, 3}
+    assert make_schedule("switch-on-success", 1, 0, rng=0).step(np.ones(1)) == 0
+
+
+def test_uniform_mixture_redraws_every_step():
+    s = make_schedule("uniform", 3, 0, rng=0)
+    heads = _episode(s, np.zeros((3000, 3)))
+    counts = np.bincount(heads, minlength=3)
+    assert counts.min() > 900
+    assert np.mean(np.diff(heads) != 0) > 0.6  # 2/3 expected
+
+
+class _FakeLearner:
+    def __init__(self, q):
+        self.q = np.asarray(q, dtype=np.float32)
+
+    def q_values(self, obs):
+        return np.repeat(self.q[None], len(obs), axis=0)
+
+
+def test_adaptive_favours_low_values_and_keeps_the_intentional_head():
+    s = make_schedule("adaptive", 4, 0, rng=0, temperature=0.5, intentional_prob=0.3)
+    learner = _FakeLearner([5.0, 10.0, 0.0, 10.0])
+    p = s.probabilities(learner.q)
+    assert p.sum() == pytest.approx(1.0) and p[0] >= 0.3
+    assert p[2] > p[1] and p[1] == pytest.approx(p[3])
+    heads = [s.start_episode(np.zeros(8), learner) for _ in range(2000)]
+    np.testing.assert_allclose(np.bincount(heads, minlength=4) / 2000, p, atol=0.04)
+    assert s.step(np.ones(4)) == heads[-1]  # fixed within the episode
+    # Scale-free: multiplying every value by 100 changes nothing.
+    np.testing.assert_allclose(s.probabilities(learner.q * 100), p, rtol=1e-4)
+    with pytest.raises(ValueError):
+        s.start_episode(None, None)
+
+
+def test_schedules_by_name_and_state_round_trip():
+    assert set(SCHEDULES) == {"fixed", "random-episode", "switch-on-success", "uniform", "adaptive"}
+    with pytest.raises(ValueError, match="fixed.*random-episode.*switch-on-success.*uniform.*adaptive"):
+        make_schedule("greedy", 3, 0)
+    with pytest.raises(ValueError):
+        make_schedule("fixed", 3, 3)
+    with pytest.raises(ValueError):
+        make_schedule("fixed", 3, 0, temperature=2.0)
+    a = make_schedule("uniform", 5, 0, rng=1)
+    _episode(a, np.zeros((7, 5)))
+    b = make_schedule("uniform", 5, 0, rng=2)
+    b.load_state_dict(a.state_dict())
+    assert _episode(a, np.zeros((10, 5)))[1:] == _episode(b, np.zeros((10, 5)))[1:]
