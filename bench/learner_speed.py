@@ -14,6 +14,7 @@ matmul rate (1024 x 1024, same threads), measured in the same run.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import statistics
 import time
 
@@ -58,10 +59,11 @@ def matmul_gflops(n: int = 1024, seconds: float = 0.5) -> float:
     return best
 
 
-def _batch(K: int, B: int, obs_dim: int, action_dim: int) -> Batch:
+def _batch(K: int, B: int, obs_dim: int, action_dim: int, device: str = "cpu") -> Batch:
     g = torch.Generator().manual_seed(0)
-    return Batch(torch.randn(B, obs_dim, generator=g), torch.rand(B, action_dim, generator=g) * 2 - 1,
-                 (torch.rand(B, K, generator=g) < 0.1).float(), torch.randn(B, obs_dim, generator=g), torch.zeros(B))
+    b = Batch(torch.randn(B, obs_dim, generator=g), torch.rand(B, action_dim, generator=g) * 2 - 1,
+              (torch.rand(B, K, generator=g) < 0.1).float(), torch.randn(B, obs_dim, generator=g), torch.zeros(B))
+    return Batch(*(t.to(device) for t in b))
 
 
 def _rate(fn, seconds: float) -> float:
@@ -74,15 +76,20 @@ def _rate(fn, seconds: float) -> float:
             return n / el
 
 
-def measure(K: int, batch: int = 64, seconds: float = 2.0, *, obs_dim: int = 8, action_dim: int = 2,
-            config: AgentConfig | None = None, reference: bool = True, rounds: int = 5) -> dict:
+def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None = None, obs_dim: int = 8,
+            action_dim: int = 2, config: AgentConfig | None = None, reference: bool = True,
+            rounds: int = 5) -> dict:
     """Updates per second of `Learner` (and of the per-head-loop reference) at K heads.
 
-    Spends about `seconds` on each learner, split into `rounds` alternating rounds."""
+    Spends about `seconds` on each learner, split into `rounds` alternating rounds. Sets torch to
+    `THREADS` threads. `device` overrides `config.device`; every update ends with `.item()` on
+    its metrics, so GPU timings include the synchronisation."""
     torch.set_num_threads(THREADS)
     cfg = config or AgentConfig(batch_size=batch)
+    if device is not None:
+        cfg = dataclasses.replace(cfg, device=device)
     learner = Learner(cfg, obs_dim, action_dim, K, seed=0)
-    b = _batch(K, batch, obs_dim, action_dim)
+    b = _batch(K, batch, obs_dim, action_dim, cfg.device)
     fns = {"updates_per_s": lambda: learner.update(b)}
     if reference:
         ref = ReferenceLearner(cfg, learner.state.actor, learner.state.critic)
@@ -94,7 +101,8 @@ def measure(K: int, batch: int = 64, seconds: float = 2.0, *, obs_dim: int = 8, 
     for _ in range(rounds):
         for k, fn in fns.items():
             rates[k].append(_rate(fn, seconds / rounds))
-    out: dict = {"K": K, "batch": batch, "precision": cfg.precision, "threads": torch.get_num_threads()}
+    out: dict = {"K": K, "batch": batch, "device": cfg.device, "precision": cfg.precision,
+                 "threads": torch.get_num_threads()}
     for k, r in rates.items():
         out[k] = statistics.median(r)
     if not reference:

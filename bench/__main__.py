@@ -1,0 +1,124 @@
+"""The benchmark suite: one command, one table, one JSON file.
+
+    python -m bench [--quick] [--out bench/results.json] [--skip sb3,eval]
+
+Every figure is a ratio measured in this run against its reference on the same machine and
+threads (these machines are shared and noisy, so absolute numbers from different runs are not
+comparable):
+- learner updates/s for K in {1, 18, 43} at batch 64 and 256, against the per-head-loop reference
+  and against the machine's own limit (the update's FLOPs at the sustained rate of one plain
+  float32 matmul of the same total FLOPs);
+- end-to-end training steps/s at K = 1 against Stable-Baselines3's DDPG (optional extra `bench`);
+- evaluating 43 heads x 10 episodes batched against 430 sequential episodes;
+- the environment step against the raw MuJoCo physics it contains.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import time
+from pathlib import Path
+
+import torch
+
+TARGETS = {
+    "learner_k43_b64_updates_per_s": 150.0,
+    "learner_k43_b64_fraction_of_limit": 0.5,
+    "train_vs_sb3_ratio": 2.0,
+    "eval_ratio": 10.0,
+    "env_ratio_max": 1.3,
+}
+
+
+def matmul_flops_per_s(flops: float, seconds: float = 1.0) -> float:
+    """Sustained float32 FLOP/s of one square matmul whose FLOP count (2 n^3) equals `flops`."""
+    n = max(16, round((flops / 2) ** (1 / 3)))
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    out = torch.empty(n, n)
+    for _ in range(3):
+        torch.mm(a, b, out=out)
+    count, start = 0, time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        torch.mm(a, b, out=out)
+        count += 1
+    return 2 * n**3 * count / (time.perf_counter() - start)
+
+
+def machine() -> dict:
+    cpu = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+        "torch": torch.__version__, "python": platform.python_version(),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+
+
+def run(quick: bool, skip: set[str], device: str) -> dict:
+    from bench import env_speed, eval_speed, learner_speed, train_vs_sb3
+    from iu.agent import AgentConfig
+
+    seconds = 1.0 if quick else 3.0
+    results: dict = {"machine": machine(), "targets": TARGETS}
+    results["learner"] = []
+    for k in (1, 18, 43):
+        for batch in (64, 256):
+            row = learner_speed.measure(k, batch, seconds, config=AgentConfig(batch_size=batch, device=device))
+            limit = matmul_flops_per_s(row["flops_per_update"], seconds / 2) / row["flops_per_update"]
+            row = {**row, "limit_updates_per_s": limit,
+                   "fraction_of_limit": row["updates_per_s"] / limit}
+            results["learner"].append(row)
+            print(f"learner K={k:2d} batch={batch:3d}: {row['updates_per_s']:7.1f} updates/s  "
+                  f"(reference {row['reference_updates_per_s']:6.1f}, limit {limit:7.1f}, "
+                  f"{100 * row['fraction_of_limit']:4.1f}% of it)", flush=True)
+    if "sb3" not in skip:
+        try:
+            results["train_vs_sb3"] = train_vs_sb3.measure(1000 if quick else 3000)
+            r = results["train_vs_sb3"]
+            print(f"train K=1: iu {r['iu_steps_per_s']:.0f} steps/s, SB3 {r['sb3_steps_per_s']:.0f} "
+                  f"steps/s, ratio {r['ratio']:.2f}", flush=True)
+        except ImportError as exc:
+            print(f"train_vs_sb3 skipped: {exc} (pip install -e '.[bench]')")
+    if "eval" not in skip:
+        results["eval"] = eval_speed.measure(2 if quick else 10)
+        r = results["eval"]
+        print(f"eval {r['heads']} heads x {r['episodes']}: batched {r['batched_s']:.1f} s, "
+              f"sequential {r['sequential_s']:.1f} s, ratio {r['ratio']:.1f}", flush=True)
+    if "env" not in skip:
+        results["env"] = env_speed.measure(seconds=seconds)
+        r = results["env"]
+        print(f"env: {r['steps_per_s']:.0f} steps/s, raw physics {r['raw_physics_steps_per_s']:.0f} "
+              f"steps/s, ratio {r['ratio']:.3f}", flush=True)
+    return results
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(prog="python -m bench", description="Run iu's benchmark suite.")
+    parser.add_argument("--quick", action="store_true", help="shorter measurements (noisier)")
+    parser.add_argument("--out", default=str(Path(__file__).with_name("results.json")),
+                        help="where to write the JSON results (default bench/results.json)")
+    parser.add_argument("--skip", default="", help="comma-separated parts to skip: sb3, eval, env")
+    parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
+    parser.add_argument("--device", default="cpu", help="device of the learner benchmark (cpu or cuda)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    results = run(args.quick, {s.strip() for s in args.skip.split(",") if s.strip()}, args.device)
+    out = Path(args.out)
+    tmp = out.with_name(f".{out.name}.partial")
+    tmp.write_text(json.dumps(results, indent=2) + "\n")
+    tmp.replace(out)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,43 @@
+"""The agent learns (Brax style: not just that training runs, but that test reward rises).
+
+The 18-task stream of fig3-left follows near(red, blue); the eight fist-direction heads
+(north/south/east/west of the fist relative to each block) are never followed, so whatever they
+learn they learn off-policy from the intentional head's experience: the paper's mechanism.
+They start near their chance level (about 0.5) and, in the runs measured while writing this
+test, reached 0.96-0.99 within 4,000 steps.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from iu.agent import AgentConfig
+from iu.experiments.run import read_metrics
+from iu.experiments.train import TrainConfig, train
+
+
+@pytest.mark.slow
+def test_unintentional_heads_learn_off_policy(tmp_path):
+    run = train(
+        TrainConfig(
+            experiment="fig3-left", tasks=18, steps=4_000, eval_every=4_000, eval_episodes=10,
+            eval_episodes_intentional=10, out=str(tmp_path / "run"), threads=1, save_replay=False,
+            agent=AgentConfig(replay_size=10_000),
+        ),
+        progress=False,
+    )
+    import json
+
+    names = json.loads((run / "config.json").read_text())["task_names"]
+    rows = read_metrics(run)
+    assert [r["step"] for r in rows] == [0, 4_000]
+    directions = [i for i, n in enumerate(names)
+                  if n.split("(")[0] in ("north", "south", "east", "west") and "fist" in n]
+    assert len(directions) == 8
+    before = np.array(rows[0]["test_reward"])[directions]
+    after = np.array(rows[-1]["test_reward"])[directions]
+    assert before.mean() < 0.7  # the untrained heads are near chance
+    assert after.mean() > 0.85, f"fist-direction heads reached only {after.round(2)}"
+    assert after.mean() > before.mean() + 0.25
+    assert (after > 0.6).all(), f"some fist-direction head did not learn: {after.round(2)}"
