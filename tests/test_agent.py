@@ -15,6 +15,16 @@ OBS, ACT = 8, 2
 FORMS = ("preactivation", "additive")
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: one thread is as fast, and immune to other processes on the cores
+    (OpenMP threads that wait on a descheduled peer make tiny ops 10-100x slower)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def _gen(seed=0):
     return torch.Generator().manual_seed(seed)
 
@@ -106,6 +116,15 @@ def test_forward_heads_matches_forward():
     obs = torch.randn(9, OBS)
     heads = torch.tensor([0, 6, 3, 3, 1, 0, 2, 5, 4])
     torch.testing.assert_close(actor.forward_heads(obs, heads), actor(obs)[torch.arange(9), heads])
+
+
+@pytest.mark.parametrize("runs", [[3, 3, 6], [4, 2, 2, 8], [5], [1, 2, 3]])
+def test_forward_heads_in_runs_matches_forward(runs):
+    """The evaluator's layout: runs of one head (computed one gather per run)."""
+    actor = Actor(OBS, ACT, 7, 32, generator=_gen())
+    heads = torch.cat([torch.full((r,), (3 * i) % 7) for i, r in enumerate(runs)])
+    obs = torch.randn(len(heads), OBS)
+    torch.testing.assert_close(actor.forward_heads(obs, heads), actor(obs)[torch.arange(len(heads)), heads])
 
 
 def test_additive_critic_is_separable():

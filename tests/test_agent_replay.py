@@ -7,6 +7,16 @@ import torch
 from iu.agent import ReplayBuffer
 
 
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Small tensors: one thread is as fast, and immune to other processes on the cores
+    (OpenMP threads that wait on a descheduled peer make tiny ops 10-100x slower)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def _fill(buf, n, start=0):
     for t in range(start, start + n):
         buf.add(np.full(3, t), np.full(2, -t), np.arange(4) + 10 * t, np.full(3, t + 0.5), terminal=(t % 3 == 0))

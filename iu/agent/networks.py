@@ -75,11 +75,21 @@ class Actor(nn.Module):
         return actions.permute(2, 0, 1)
 
     def forward_heads(self, obs: torch.Tensor, heads: torch.Tensor) -> torch.Tensor:
-        """The action of head `heads[n]` for row n, (N, A); computes only those heads."""
+        """The action of head `heads[n]` for row n, (N, A); computes only those heads.
+
+        Rows that come in runs of one head (as the evaluator lays out its episodes) are computed
+        per run of g rows, g the gcd of the run lengths: one weight gather per run, not per row.
+        """
         h2 = self.torso(obs)
-        w3, b3, w4, b4 = self.w3[heads], self.b3[heads], self.w4[heads], self.b4[heads]
-        h3 = torch.tanh(torch.baddbmm(b3.unsqueeze(1), h2.unsqueeze(1), w3.transpose(1, 2)))
-        return torch.tanh(torch.baddbmm(b4.unsqueeze(1), h3, w4.transpose(1, 2))).squeeze(1)
+        n = heads.shape[0]
+        _, runs = torch.unique_consecutive(heads, return_counts=True)
+        g = math.gcd(*runs.tolist()) if n else 1
+        group_heads = heads[::g]
+        w3, b3, w4, b4 = (self.w3[group_heads], self.b3[group_heads], self.w4[group_heads],
+                          self.b4[group_heads])
+        h2 = h2.view(n // g, g, self.hidden)
+        h3 = torch.tanh(torch.baddbmm(b3.unsqueeze(1), h2, w3.transpose(1, 2)))
+        return torch.tanh(torch.baddbmm(b4.unsqueeze(1), h3, w4.transpose(1, 2))).reshape(n, self.action_dim)
 
 
 class Critic(nn.Module):
@@ -251,7 +261,7 @@ class _CriticHeads(torch.autograd.Function):
             dz = dpre.sum(0).t()
         du = dc = da = None
         # dU and dc in one pass over dpre: the action with a row of ones appended.
-        a1 = _with_ones(a_t, a_t.dim() - 2)  # (A+1, B) or (K, A+1, B)
+        a1 = _with_ones(a_t, a_t.dim() - 2) if need[2] or need[3] else None  # (A+1, B) | (K, A+1, B)
         if a_t.dim() == 2:
             flat = dpre.view(K * H, B)
             if need[2] or need[3]:

@@ -84,7 +84,7 @@ def write_strip(run: LoadedRun, task: str, out: str | Path, seed: int = 0, frame
     ax.set_aspect("equal")
     ax.set_xlabel("x (m, east)")
     ax.set_ylabel("y (m, north)")
-    ax.legend(fontsize=7, loc="lower left")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     fig.suptitle(f"{run.task_names[head]}: mean reward {rewards.mean():.2f} (step {run.step})")
     tmp = out.with_name(f".{out.stem}.partial.png")
     fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")

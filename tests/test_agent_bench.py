@@ -1,0 +1,30 @@
+"""bench.learner_speed: the analytic FLOP count and a smoke run of `measure`."""
+
+import pytest
+import torch
+from torch.utils.flop_counter import FlopCounterMode
+
+from bench.learner_speed import _batch, flops_per_update, measure
+from iu.agent import AgentConfig, Learner
+
+
+@pytest.mark.parametrize("K,form", [(1, "preactivation"), (7, "preactivation"), (7, "additive")])
+def test_flops_per_update_matches_counted_matmuls(K, form):
+    """The layer-size count against torch's FLOP counter over one real update. They differ by the
+    bias columns, the output layer's input gradient (an elementwise product in the learner) and
+    in-place `addmm_` (additive form), which the counter skips: within 2% (5% additive)."""
+    cfg = AgentConfig(actor_hidden=32, critic_hidden=48, critic_form=form)
+    learner = Learner(cfg, 8, 2, K, seed=0)
+    batch = _batch(K, 16, 8, 2)
+    with FlopCounterMode(display=False) as counter:
+        learner.update(batch)
+    expected = flops_per_update(K, 16, 8, 2, 32, 48, form)
+    assert counter.get_total_flops() == pytest.approx(expected, rel=0.02 if form == "preactivation" else 0.05)
+
+
+def test_measure_smoke():
+    threads = torch.get_num_threads()
+    r = measure(3, batch=8, seconds=0.2, config=AgentConfig(actor_hidden=16, critic_hidden=16, batch_size=8), rounds=2)
+    torch.set_num_threads(threads)
+    assert r["updates_per_s"] > 0 and r["reference_updates_per_s"] > 0
+    assert r["flops_per_update"] == flops_per_update(3, 8, 8, 2, 16, 16)
