@@ -28,13 +28,12 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from iu.experiments.files import atomic_write_bytes
 from iu.experiments.metrics import METRICS_NAME, read_metrics_file
 
 CONFIG_NAME = "config.json"
@@ -194,28 +193,13 @@ def _steps_formatter():
     return FuncFormatter(fmt)
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-            handle.flush()
-            os.fsync(handle.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _save(fig, out_dir: Path, stem: str) -> list[Path]:
     paths = []
     for fmt in FORMATS:
         buf = io.BytesIO()
         fig.savefig(buf, format=fmt, dpi=150, bbox_inches="tight", pad_inches=0.08)
         path = out_dir / f"{stem}.{fmt}"
-        _atomic_write_bytes(path, buf.getvalue())
+        atomic_write_bytes(path, buf.getvalue())
         paths.append(path)
     return paths
 
@@ -384,7 +368,7 @@ def write_summary(table: list[dict], out_dir: Path, title: str) -> list[Path]:
     for row in table:
         writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in row.items()})
     csv_path = out_dir / "summary.csv"
-    _atomic_write_bytes(csv_path, buf.getvalue().encode())
+    atomic_write_bytes(csv_path, buf.getvalue().encode())
 
     lines = [f"# {title}", "",
              "Intentional task's test reward (mean per step) at the common final step (the last "
@@ -400,7 +384,7 @@ def write_summary(table: list[dict], out_dir: Path, title: str) -> list[Path]:
             f"{row['success_mean']:.2f} | {row['initial_reward_mean']:.3f} |"
         )
     md_path = out_dir / "summary.md"
-    _atomic_write_bytes(md_path, ("\n".join(lines) + "\n").encode())
+    atomic_write_bytes(md_path, ("\n".join(lines) + "\n").encode())
     return [csv_path, md_path]
 
 

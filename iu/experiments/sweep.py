@@ -382,14 +382,14 @@ class _Board:
 
 
 def _write_if_changed(path: Path, text: str) -> None:
-    from iu.experiments.checkpoint import _atomic_write
+    from iu.experiments.files import atomic_write_bytes
 
     try:
         if path.read_text() == text:
             return
     except OSError:
         pass
-    _atomic_write(path, lambda handle: handle.write(text.encode()))
+    atomic_write_bytes(path, text.encode())
 
 
 # --- the sweep -------------------------------------------------------------------------------
