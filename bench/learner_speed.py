@@ -78,13 +78,14 @@ def _rate(fn, seconds: float) -> float:
 
 def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None = None, obs_dim: int = 8,
             action_dim: int = 2, config: AgentConfig | None = None, reference: bool = True,
-            rounds: int = 5) -> dict:
+            rounds: int = 5, threads: int | None = None) -> dict:
     """Updates per second of `Learner` (and of the per-head-loop reference) at K heads.
 
-    Spends about `seconds` on each learner, split into `rounds` alternating rounds. Sets torch to
-    `THREADS` threads. `device` overrides `config.device`; every update ends with `.item()` on
+    Spends about `seconds` on each learner, split into `rounds` alternating rounds. `threads`
+    sets torch's thread count (default: leave it as the caller set it; the command line uses 2). `device` overrides `config.device`; every update ends with `.item()` on
     its metrics, so GPU timings include the synchronisation."""
-    torch.set_num_threads(THREADS)
+    if threads is not None:
+        torch.set_num_threads(threads)
     cfg = config or AgentConfig(batch_size=batch)
     if device is not None:
         cfg = dataclasses.replace(cfg, device=device)
@@ -121,10 +122,11 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--seconds", type=float, default=2.0, help="per learner per configuration")
     p.add_argument("--precision", choices=["float32", "bfloat16"], default="float32")
     p.add_argument("--no-reference", action="store_true")
+    p.add_argument("--threads", type=int, default=THREADS)
     args = p.parse_args(argv)
-    torch.set_num_threads(THREADS)
+    torch.set_num_threads(args.threads)
     peak = matmul_gflops()
-    print(f"torch {torch.__version__}, {THREADS} threads, float32 matmul {peak:.0f} GFLOP/s")
+    print(f"torch {torch.__version__}, {args.threads} threads, float32 matmul {peak:.0f} GFLOP/s")
     print(f"{'K':>3} {'batch':>5} {'updates/s':>10} {'reference':>10} {'speedup':>8} "
           f"{'MFLOP/upd':>10} {'GFLOP/s':>8} {'% matmul':>8}")
     for B in args.batches:

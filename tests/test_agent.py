@@ -111,11 +111,18 @@ def test_head_functions_gradcheck(form):
         assert torch.autograd.gradcheck(_CriticHeads.apply, args)
 
 
-def test_forward_heads_matches_forward():
+@pytest.mark.parametrize("heads", [
+    [0, 6, 3, 3, 1, 0, 2, 5, 4],  # every head, uneven groups
+    [5],  # one row
+    [2, 2, 4, 2],  # some heads
+    [1] * 30 + [0, 6],  # one large group: computing all heads is cheaper than padding
+    list(range(7)) * 5,  # every head, even groups (evaluation): no gather
+])
+def test_forward_heads_matches_forward(heads):
     actor = Actor(OBS, ACT, 7, 32, generator=_gen())
-    obs = torch.randn(9, OBS)
-    heads = torch.tensor([0, 6, 3, 3, 1, 0, 2, 5, 4])
-    torch.testing.assert_close(actor.forward_heads(obs, heads), actor(obs)[torch.arange(9), heads])
+    heads = torch.tensor(heads)
+    obs = torch.randn(len(heads), OBS, generator=_gen(9))
+    torch.testing.assert_close(actor.forward_heads(obs, heads), actor(obs)[torch.arange(len(heads)), heads])
 
 
 @pytest.mark.parametrize("runs", [[3, 3, 6], [4, 2, 2, 8], [5], [1, 2, 3]])

@@ -24,7 +24,8 @@ def test_flops_per_update_matches_counted_matmuls(K, form):
 
 def test_measure_smoke():
     threads = torch.get_num_threads()
-    r = measure(3, batch=8, seconds=0.2, config=AgentConfig(actor_hidden=16, critic_hidden=16, batch_size=8), rounds=2)
+    cfg = AgentConfig(actor_hidden=16, critic_hidden=16, batch_size=8)
+    r = measure(3, batch=8, seconds=0.2, config=cfg, rounds=2, threads=1)
     torch.set_num_threads(threads)
     assert r["updates_per_s"] > 0 and r["reference_updates_per_s"] > 0
     assert r["flops_per_update"] == flops_per_update(3, 8, 8, 2, 16, 16)

@@ -23,7 +23,7 @@ class AgentConfig:
 
     critic_form: str = "preactivation"
     """How the action enters the critic. "preactivation" (default):
-    `h_i = tanh(W2 h1(s) + b2 + U_i a_i + c_i)`, `Q_i = v_i . h_i + d_i`.
+    `h_i = tanh(W2 h1(s) + U_i a_i + c_i)`, `Q_i = v_i . h_i + d_i`.
     "additive" (the paper's figure, literally):
     `Q_i = v_i . (tanh(W2 h1(s) + b2) + tanh(U_i a_i + c_i)) + d_i`, additively separable,
     so dQ_i/da is the same in every state."""

@@ -75,21 +75,32 @@ class Actor(nn.Module):
         return actions.permute(2, 0, 1)
 
     def forward_heads(self, obs: torch.Tensor, heads: torch.Tensor) -> torch.Tensor:
-        """The action of head `heads[n]` for row n, (N, A); computes only those heads.
+        """The action of head `heads[n]` for row n, (N, A) (acting and evaluation).
 
-        Rows that come in runs of one head (as the evaluator lays out its episodes) are computed
-        per run of g rows, g the gcd of the run lengths: one weight gather per run, not per row.
-        """
+        The rows are grouped by head and padded to the largest group, so that each head's rows
+        go through its weights in one batched matmul (U groups of m rows, no loop); when that
+        padding would cost more than computing every head for every row (U * m > N * K), all
+        heads are computed and each row's head picked out instead."""
+        K, H = self.num_heads, self.hidden
+        N = heads.shape[0]
         h2 = self.torso(obs)
-        n = heads.shape[0]
-        _, runs = torch.unique_consecutive(heads, return_counts=True)
-        g = math.gcd(*runs.tolist()) if n else 1
-        group_heads = heads[::g]
-        w3, b3, w4, b4 = (self.w3[group_heads], self.b3[group_heads], self.w4[group_heads],
-                          self.b4[group_heads])
-        h2 = h2.view(n // g, g, self.hidden)
-        h3 = torch.tanh(torch.baddbmm(b3.unsqueeze(1), h2, w3.transpose(1, 2)))
-        return torch.tanh(torch.baddbmm(b4.unsqueeze(1), h3, w4.transpose(1, 2))).reshape(n, self.action_dim)
+        sorted_heads, order = torch.sort(heads, stable=True)
+        groups, group_of, counts = torch.unique_consecutive(sorted_heads, return_inverse=True, return_counts=True)
+        U, m = groups.shape[0], int(counts.max())
+        if U * m > N * K:
+            return self.forward(obs)[torch.arange(N, device=obs.device), heads]
+        pos = torch.arange(N, device=obs.device) - (torch.cumsum(counts, 0) - counts)[group_of]
+        x = h2.new_zeros(U, m, H)
+        x[group_of, pos] = h2[order]
+        if U == K:  # every head present: the stacked weights as they are, no gather
+            w3, b3, w4, b4 = self.w3, self.b3, self.w4, self.b4
+        else:
+            w3, b3, w4, b4 = self.w3[groups], self.b3[groups], self.w4[groups], self.b4[groups]
+        h3 = torch.tanh(torch.baddbmm(b3.unsqueeze(1), x, w3.transpose(1, 2)))  # (U, m, H)
+        a = torch.tanh(torch.baddbmm(b4.unsqueeze(1), h3, w4.transpose(1, 2)))  # (U, m, A)
+        out = a.new_empty(N, a.shape[2])
+        out[order] = a[group_of, pos]
+        return out
 
 
 class Critic(nn.Module):
