@@ -15,14 +15,7 @@ OBS, ACT = 8, 2
 FORMS = ("preactivation", "additive")
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one thread is as fast, and immune to other processes on the cores
-    (OpenMP threads that wait on a descheduled peer make tiny ops 10-100x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _gen(seed=0):

@@ -7,14 +7,7 @@ import torch
 from iu.agent import ReplayBuffer
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """Small tensors: one thread is as fast, and immune to other processes on the cores
-    (OpenMP threads that wait on a descheduled peer make tiny ops 10-100x slower)."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _fill(buf, n, start=0):
