@@ -79,7 +79,8 @@ def run(quick: bool, skip: set[str], device: str) -> dict:
                    "fraction_of_limit": row["updates_per_s"] / limit}
             results["learner"].append(row)
             print(f"learner K={k:2d} batch={batch:3d}: {row['updates_per_s']:7.1f} updates/s  "
-                  f"(reference {row['reference_updates_per_s']:6.1f}, limit {limit:7.1f}, "
+                  f"(unfused {row['unfused_updates_per_s']:6.1f}, reference "
+                  f"{row['reference_updates_per_s']:6.1f}, limit {limit:7.1f}, "
                   f"{100 * row['fraction_of_limit']:4.1f}% of it)", flush=True)
     if "sb3" not in skip:
         try:

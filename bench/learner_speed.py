@@ -3,9 +3,10 @@
     python -m bench.learner_speed                 # K = 1, 18, 43 at batch 64 and 256
     python -m bench.learner_speed --heads 43 --batches 64 --seconds 4 --precision bfloat16
 
-Both learners start from the same weights and update on the same fixed batch, in alternating
-rounds within one process, so that their ratio holds on a shared, noisy machine; the rate
-reported is the median over rounds. `flops_per_update` counts the matmul FLOPs of one update
+The stacked learner is also timed with its fused critic kernel switched off ("unfused",
+`iu.agent.kernels.use_kernels(False)`). All learners start from the same weights and update on
+the same fixed batch, in alternating rounds within one process, so that their ratios hold on a
+shared, noisy machine; the rate reported is the median over rounds. `flops_per_update` counts the matmul FLOPs of one update
 analytically (2 per multiply-add: forward, weight gradients, and the input gradients the
 update needs); elementwise work is not counted. `matmul_gflops` is this machine's float32
 matmul rate (1024 x 1024, same threads), measured in the same run.
@@ -22,6 +23,7 @@ import torch
 
 from iu.agent.config import AgentConfig
 from iu.agent.learner import Learner
+from iu.agent import kernels
 from iu.agent.reference import ReferenceLearner
 from iu.agent.replay import Batch
 
@@ -92,6 +94,11 @@ def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None
     learner = Learner(cfg, obs_dim, action_dim, K, seed=0)
     b = _batch(K, batch, obs_dim, action_dim, cfg.device)
     fns = {"updates_per_s": lambda: learner.update(b)}
+    if kernels.available() and torch.device(cfg.device).type == "cpu":
+        def unfused():
+            with kernels.use_kernels(False):  # the critic's per-head part as plain torch ops
+                learner.update(b)
+        fns["unfused_updates_per_s"] = unfused
     if reference:
         ref = ReferenceLearner(cfg, learner.state.actor, learner.state.critic)
         fns["reference_updates_per_s"] = lambda: ref.update(b)
@@ -108,6 +115,7 @@ def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None
         out[k] = statistics.median(r)
     if not reference:
         out["reference_updates_per_s"] = float("nan")
+    out.setdefault("unfused_updates_per_s", float("nan"))
     out["speedup"] = out["updates_per_s"] / out["reference_updates_per_s"]
     out["flops_per_update"] = flops_per_update(K, batch, obs_dim, action_dim, cfg.actor_hidden,
                                                cfg.critic_hidden, cfg.critic_form)
@@ -127,13 +135,14 @@ def main(argv: list[str] | None = None) -> None:
     torch.set_num_threads(args.threads)
     peak = matmul_gflops()
     print(f"torch {torch.__version__}, {args.threads} threads, float32 matmul {peak:.0f} GFLOP/s")
-    print(f"{'K':>3} {'batch':>5} {'updates/s':>10} {'reference':>10} {'speedup':>8} "
+    print(f"{'K':>3} {'batch':>5} {'updates/s':>10} {'unfused':>8} {'reference':>10} {'speedup':>8} "
           f"{'MFLOP/upd':>10} {'GFLOP/s':>8} {'% matmul':>8}")
     for B in args.batches:
         for K in args.heads:
             cfg = AgentConfig(batch_size=B, precision=args.precision)
             r = measure(K, B, args.seconds, config=cfg, reference=not args.no_reference)
-            print(f"{K:>3} {B:>5} {r['updates_per_s']:>10.1f} {r['reference_updates_per_s']:>10.1f} "
+            print(f"{K:>3} {B:>5} {r['updates_per_s']:>10.1f} {r['unfused_updates_per_s']:>8.1f} "
+                  f"{r['reference_updates_per_s']:>10.1f} "
                   f"{r['speedup']:>7.1f}x {r['flops_per_update'] / 1e6:>10.1f} {r['gflops_per_s']:>8.1f} "
                   f"{100 * r['gflops_per_s'] / peak:>7.0f}%", flush=True)
 

@@ -5,18 +5,19 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from bench.learner_speed import _batch, flops_per_update, measure
-from iu.agent import AgentConfig, Learner
+from iu.agent import AgentConfig, Learner, kernels
 
 
 @pytest.mark.parametrize("K,form", [(1, "preactivation"), (7, "preactivation"), (7, "additive")])
 def test_flops_per_update_matches_counted_matmuls(K, form):
     """The layer-size count against torch's FLOP counter over one real update. They differ by the
     bias columns, the output layer's input gradient (an elementwise product in the learner) and
-    in-place `addmm_` (additive form), which the counter skips: within 2% (5% additive)."""
+    in-place `addmm_` (additive form), which the counter skips: within 2% (5% additive). The
+    counter sees torch ops only, so the critic's fused kernel is switched off here."""
     cfg = AgentConfig(actor_hidden=32, critic_hidden=48, critic_form=form)
     learner = Learner(cfg, 8, 2, K, seed=0)
     batch = _batch(K, 16, 8, 2)
-    with FlopCounterMode(display=False) as counter:
+    with FlopCounterMode(display=False) as counter, kernels.use_kernels(False):
         learner.update(batch)
     expected = flops_per_update(K, 16, 8, 2, 32, 48, form)
     assert counter.get_total_flops() == pytest.approx(expected, rel=0.02 if form == "preactivation" else 0.05)

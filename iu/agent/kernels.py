@@ -1,0 +1,180 @@
+"""The fused CPU kernel of the critic's per-head part (`critic_heads.c`), compiled on first use.
+
+Why: at K = 43 the critic's per-head tensors (K, 400, B) do not fit in the L2 cache, and the
+plain torch path makes about ten passes over them per update (the addmm of the action, the
+trunk add, tanh, the product with v, and as many again backwards). The C kernel keeps each
+head's hidden row in registers and L1; the backward pass recomputes it. See docs/performance.md
+for what it bought.
+
+The source is compiled with the system C compiler (`$CC`, else `cc`) into a cache folder
+(`$IU_KERNEL_CACHE`, else `~/.cache/iu/kernels`), keyed by the source, the flags and the CPU,
+and loaded with ctypes; it splits the heads over torch's OpenMP threads. Where
+there is no compiler, the build fails, or `IU_KERNELS=0` is set, `available()` is False and the
+networks use the plain torch path, which computes the same function.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import tempfile
+import threading
+import warnings
+from pathlib import Path
+
+import torch
+
+SOURCE = Path(__file__).with_name("critic_heads.c")
+# No -ffast-math: linked into a shared object it sets flush-to-zero for the whole process.
+# These flags let the compiler vectorise the reductions and nothing more.
+FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp", "-fPIC", "-shared",
+         "-fno-math-errno", "-fno-trapping-math", "-fno-signed-zeros", "-fassociative-math",
+         "-std=c99"]
+
+MAX_ACTION = 8
+"""The largest action size the kernel handles (larger ones take the torch path)."""
+
+_lock = threading.Lock()
+_lib: ctypes.CDLL | None = None
+_tried = False
+_enabled = True
+_P = ctypes.c_void_p
+_I = ctypes.c_int
+
+
+def _cpu_key() -> str:
+    try:  # a cluster's nodes can share a home folder but not an instruction set
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return line
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def _build() -> ctypes.CDLL:
+    compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
+    if not compiler:
+        raise RuntimeError("no C compiler (cc or gcc) on PATH")
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), compiler.encode(),
+                                     _cpu_key().encode()])).hexdigest()[:16]
+    cache = Path(os.environ.get("IU_KERNEL_CACHE") or Path.home() / ".cache" / "iu" / "kernels")
+    target = cache / f"critic_heads-{key}.so"
+    if not target.is_file():
+        cache.mkdir(parents=True, exist_ok=True)
+        # Build beside the target and rename: concurrent workers never load a half-written file.
+        fd, tmp = tempfile.mkstemp(dir=cache, suffix=".so.tmp")
+        os.close(fd)
+        try:
+            proc = subprocess.run([compiler, *FLAGS, "-o", tmp, str(SOURCE)],
+                                  capture_output=True, text=True, timeout=120)
+            if proc.returncode != 0:
+                raise RuntimeError(f"{compiler} failed: {proc.stderr.strip()[:500]}")
+            os.replace(tmp, target)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+    lib = ctypes.CDLL(str(target))
+    lib.critic_heads_forward.argtypes = [_I, _I, _I, _I, _P, _P, _I, _P, _P, _P, _P, _P, _I]
+    lib.critic_heads_forward.restype = _I
+    lib.critic_heads_backward.argtypes = [_I, _I, _I, _I, _P, _P, _I, _P, _P, _P, _P,
+                                          _P, _P, _P, _P, _P, _I]
+    lib.critic_heads_backward.restype = _I
+    return lib
+
+
+def available() -> bool:
+    """True when the kernel is built and loaded (built on the first call)."""
+    global _lib, _tried
+    if _tried:
+        return _lib is not None
+    with _lock:
+        if not _tried:
+            if os.environ.get("IU_KERNELS", "1") != "0":
+                try:
+                    _lib = _build()
+                except (OSError, RuntimeError, subprocess.SubprocessError) as e:
+                    warnings.warn(f"iu: the fused critic kernel is unavailable ({e}); "
+                                  "using the plain torch path", RuntimeWarning, stacklevel=2)
+            _tried = True
+    return _lib is not None
+
+
+def usable(*tensors: torch.Tensor, action_size: int) -> bool:
+    """Whether the kernel computes on these tensors: float32 on the CPU, an action size of at
+    most MAX_ACTION, the kernel built and not switched off by `use_kernels(False)`."""
+    return (_enabled and action_size <= MAX_ACTION
+            and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
+            and available())
+
+
+@contextlib.contextmanager
+def use_kernels(enabled: bool):
+    """Within this block, use the fused kernel (True, where available) or the torch path
+    (False); for comparing the two in one process (tests, benchmarks)."""
+    global _enabled
+    previous, _enabled = _enabled, bool(enabled)
+    try:
+        yield
+    finally:
+        _enabled = previous
+
+
+def _ptr(t: torch.Tensor | None) -> int | None:
+    return None if t is None else t.data_ptr()
+
+
+def _threads(K: int) -> int:
+    return max(1, min(torch.get_num_threads(), K))
+
+
+def _check(status: int, A: int) -> None:
+    if status != 0:
+        raise ValueError(f"the fused critic kernel handles action sizes 1..8, got {A}")
+
+
+def critic_forward(z_t: torch.Tensor | None, a: torch.Tensor, u: torch.Tensor, c: torch.Tensor,
+                   v: torch.Tensor, d: torch.Tensor) -> torch.Tensor:
+    """Q (K, B) of every head: `d_k + sum_h v_kh tanh([z_t]_hb + c_kh + (u_k a_k)_hb)`.
+    `z_t` (H, B) or None; `a` (A, B) shared or (K, A, B) per head; all contiguous float32."""
+    K, H, A = u.shape
+    B = a.shape[-1]
+    q = torch.empty(K, B)
+    _check(_lib.critic_heads_forward(K, H, A, B, _ptr(z_t), a.data_ptr(), int(a.dim() == 3),
+                                     u.data_ptr(), c.data_ptr(), v.data_ptr(), d.data_ptr(),
+                                     q.data_ptr(), _threads(K)), A)
+    return q
+
+
+def critic_backward(z_t: torch.Tensor | None, a: torch.Tensor, u: torch.Tensor, c: torch.Tensor,
+                    v: torch.Tensor, g: torch.Tensor, *, need_dz: bool, need_du: bool,
+                    need_dc: bool, need_dv: bool, need_da: bool):
+    """Gradients of `sum(g * Q)` (g: (K, B)) wrt z_t (H, B), u, c, v (the hidden layer's part
+    of dv only) and the action (its own shape); None where not needed."""
+    K, H, A = u.shape
+    B = a.shape[-1]
+    per_head = a.dim() == 3
+    n = _threads(K)
+    # One accumulator per thread for the outputs that sum over heads.
+    dz = torch.zeros(n, H, B) if need_dz and z_t is not None else None
+    if need_da:
+        da = torch.empty(K, A, B) if per_head else torch.zeros(n, A, B)
+    else:
+        da = None
+    du = torch.empty(K, H, A) if need_du else None
+    dc = torch.empty(K, H) if need_dc else None
+    dv = torch.empty(K, H) if need_dv else None
+    _check(_lib.critic_heads_backward(K, H, A, B, _ptr(z_t), a.data_ptr(), int(per_head),
+                                      u.data_ptr(), c.data_ptr(), v.data_ptr(), g.data_ptr(),
+                                      _ptr(dz), _ptr(du), _ptr(dc), _ptr(dv), _ptr(da), n), A)
+    if dz is not None:
+        dz = dz[0] if n == 1 else dz.sum(0)
+    if da is not None and not per_head:
+        da = da[0] if n == 1 else da.sum(0)
+    return dz, du, dc, dv, da
