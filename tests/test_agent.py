@@ -339,3 +339,31 @@ def test_config_defaults_are_lillicrap():
     assert (c.actor_lr, c.critic_lr, c.critic_l2, c.gamma, c.tau) == (1e-4, 1e-3, 1e-2, 0.99, 1e-3)
     assert (c.batch_size, c.replay_size, c.ou_theta, c.ou_sigma) == (64, 1_000_000, 0.15, 0.2)
     assert c.precision == "float32" and c.device == "cpu" and c.updates_per_step == 1
+
+
+def test_adam_step_equals_torch_adam():
+    """The learner's direct fused-Adam call gives exactly torch.optim.Adam's step, with two
+    parameter groups (weight decay on one), over several steps, and the same state_dict."""
+    from iu.agent.learner import adam_step
+
+    def make():
+        g = _gen(4)
+        params = [torch.randn(5, 3, generator=g).requires_grad_(), torch.randn(3, generator=g).requires_grad_()]
+        opt = torch.optim.Adam([{"params": params[:1], "weight_decay": 1e-2},
+                                {"params": params[1:], "weight_decay": 0.0}], lr=1e-2, fused=True)
+        return params, opt
+
+    (pa, oa), (pb, ob) = make(), make()
+    g = _gen(5)
+    for _ in range(4):
+        grads = [torch.randn(p.shape, generator=g) for p in pa]
+        for p, q, gr in zip(pa, pb, grads):
+            p.grad, q.grad = gr.clone(), gr.clone()
+        oa.step()
+        adam_step(ob)
+    for p, q in zip(pa, pb):
+        assert torch.equal(p, q)
+    sa, sb = oa.state_dict()["state"], ob.state_dict()["state"]
+    for i in sa:
+        for key in sa[i]:
+            assert torch.equal(sa[i][key], sb[i][key]), key

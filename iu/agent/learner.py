@@ -65,6 +65,35 @@ def _adam(params, lr: float, **kw) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, foreach=True, **kw)
 
 
+def adam_step(opt: torch.optim.Adam) -> None:
+    """`opt.step()` for a fused Adam, as the one fused kernel call per parameter group that
+    `Adam.step` makes, without its per-call Python bookkeeping (about 0.25 ms a step, 10% of
+    an update at K = 1). The optimiser's own state tensors are used, so its state_dict and
+    checkpoints are unchanged; the tests hold the two exactly equal. Falls back to `opt.step()`
+    where the fast path does not apply (no state yet, not fused, missing gradients)."""
+    fused_op = getattr(torch, "_fused_adam_", None)
+    if fused_op is None or not opt.state or not all(g.get("fused") for g in opt.param_groups):
+        opt.step()
+        return
+    calls = []
+    for group in opt.param_groups:
+        params = group["params"]
+        if any(p.grad is None or p not in opt.state for p in params) or group["amsgrad"] \
+                or group["maximize"] or group.get("decoupled_weight_decay") \
+                or group.get("capturable") or torch.is_tensor(group["lr"]):
+            opt.step()
+            return
+        states = [opt.state[p] for p in params]
+        calls.append((group, params, [s["exp_avg"] for s in states],
+                      [s["exp_avg_sq"] for s in states], [s["step"] for s in states]))
+    for group, params, exp_avgs, exp_avg_sqs, steps in calls:
+        torch._foreach_add_(steps, 1)
+        beta1, beta2 = group["betas"]
+        fused_op(params, [p.grad for p in params], exp_avgs, exp_avg_sqs, [], steps,
+                 lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
+                 eps=group["eps"], amsgrad=False, maximize=False)
+
+
 class Learner:
     """Owns a `TrainingState` and updates it from replayed batches.
 
@@ -132,7 +161,7 @@ class Learner:
             c_loss = critic_loss(q, rewards, next_q, 1.0 - terminal, cfg.gamma)
             s.critic_opt.zero_grad(set_to_none=True)
             c_loss.backward()
-            s.critic_opt.step()
+            adam_step(s.critic_opt)
 
             # Actor step (eq. 4) through the updated critic (Lillicrap's Algorithm 1 order), so the
             # critic's trunk on s is recomputed, not reused from the critic step (~1% of an update).
@@ -144,7 +173,7 @@ class Learner:
             a_loss = actor_loss(q_pi)
             s.actor_opt.zero_grad(set_to_none=True)
             a_loss.backward()
-            s.actor_opt.step()
+            adam_step(s.actor_opt)
 
         # Soft target update, one fused call over all parameters: t <- t + tau (w - t).
         with torch.no_grad():
