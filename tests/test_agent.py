@@ -344,7 +344,7 @@ def test_config_defaults_are_lillicrap():
 def test_adam_step_equals_torch_adam():
     """The learner's direct fused-Adam call gives exactly torch.optim.Adam's step, with two
     parameter groups (weight decay on one), over several steps, and the same state_dict."""
-    from iu.agent.learner import adam_step
+    from iu.agent.learner import AdamStepper
 
     def make():
         g = _gen(4)
@@ -354,13 +354,20 @@ def test_adam_step_equals_torch_adam():
         return params, opt
 
     (pa, oa), (pb, ob) = make(), make()
+    stepper = AdamStepper(ob)
     g = _gen(5)
-    for _ in range(4):
+    for i in range(6):
+        if i == 3:  # a checkpoint restored into the optimiser: new state tensors
+            ob.load_state_dict(copy.deepcopy(ob.state_dict()))
+            stepper.reset()
         grads = [torch.randn(p.shape, generator=g) for p in pa]
+        stepper.zero_grad()
+        assert all(q.grad is None for q in pb)
         for p, q, gr in zip(pa, pb, grads):
             p.grad, q.grad = gr.clone(), gr.clone()
         oa.step()
-        adam_step(ob)
+        stepper.step()
+    assert stepper._plan  # the fast path was taken
     for p, q in zip(pa, pb):
         assert torch.equal(p, q)
     sa, sb = oa.state_dict()["state"], ob.state_dict()["state"]

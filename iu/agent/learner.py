@@ -65,33 +65,56 @@ def _adam(params, lr: float, **kw) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, foreach=True, **kw)
 
 
-def adam_step(opt: torch.optim.Adam) -> None:
-    """`opt.step()` for a fused Adam, as the one fused kernel call per parameter group that
-    `Adam.step` makes, without its per-call Python bookkeeping (about 0.25 ms a step, 10% of
-    an update at K = 1). The optimiser's own state tensors are used, so its state_dict and
-    checkpoints are unchanged; the tests hold the two exactly equal. Falls back to `opt.step()`
-    where the fast path does not apply (no state yet, not fused, missing gradients)."""
-    fused_op = getattr(torch, "_fused_adam_", None)
-    if fused_op is None or not opt.state or not all(g.get("fused") for g in opt.param_groups):
-        opt.step()
-        return
-    calls = []
-    for group in opt.param_groups:
-        params = group["params"]
-        if any(p.grad is None or p not in opt.state for p in params) or group["amsgrad"] \
-                or group["maximize"] or group.get("decoupled_weight_decay") \
-                or group.get("capturable") or torch.is_tensor(group["lr"]):
-            opt.step()
+class AdamStepper:
+    """`opt.zero_grad()` and `opt.step()` for a fused Adam with less Python per update.
+
+    The step is the one fused kernel call per parameter group that `Adam.step` makes, on the
+    optimiser's own state tensors (so its state_dict and checkpoints are unchanged; the tests
+    hold the two exactly equal), with the argument lists built once instead of at every step:
+    about 0.3 ms an update, 10% at K = 1. Where the fast path does not apply (no state yet, a
+    non-fused Adam, amsgrad and the like) it calls `opt.step()`. Call `reset()` after
+    `opt.load_state_dict`, which replaces the state tensors."""
+
+    def __init__(self, opt: torch.optim.Adam):
+        self.opt = opt
+        self.params = [p for g in opt.param_groups for p in g["params"]]
+        self._plan: list | bool | None = None  # None: not built yet; False: use opt.step()
+
+    def reset(self) -> None:
+        self._plan = None
+
+    def zero_grad(self) -> None:
+        for p in self.params:
+            p.grad = None
+
+    def _make_plan(self) -> list | bool:
+        opt = self.opt
+        if getattr(torch, "_fused_adam_", None) is None:
+            return False
+        plan = []
+        for group in opt.param_groups:
+            if not group.get("fused") or group["amsgrad"] or group["maximize"] \
+                    or group.get("decoupled_weight_decay") or group.get("capturable") \
+                    or group.get("differentiable") or torch.is_tensor(group["lr"]):
+                return False
+            states = [opt.state[p] for p in group["params"]]
+            plan.append((group, group["params"], [s["exp_avg"] for s in states],
+                         [s["exp_avg_sq"] for s in states], [s["step"] for s in states]))
+        return plan
+
+    def step(self) -> None:
+        if self._plan is None and all(p in self.opt.state for p in self.params):
+            self._plan = self._make_plan()
+        if not self._plan or any(p.grad is None for p in self.params):
+            self.opt.step()
             return
-        states = [opt.state[p] for p in params]
-        calls.append((group, params, [s["exp_avg"] for s in states],
-                      [s["exp_avg_sq"] for s in states], [s["step"] for s in states]))
-    for group, params, exp_avgs, exp_avg_sqs, steps in calls:
-        torch._foreach_add_(steps, 1)
-        beta1, beta2 = group["betas"]
-        fused_op(params, [p.grad for p in params], exp_avgs, exp_avg_sqs, [], steps,
-                 lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
-                 eps=group["eps"], amsgrad=False, maximize=False)
+        for group, params, exp_avgs, exp_avg_sqs, steps in self._plan:
+            torch._foreach_add_(steps, 1)
+            beta1, beta2 = group["betas"]
+            torch._fused_adam_(params, [p.grad for p in params], exp_avgs, exp_avg_sqs, [], steps,
+                               lr=group["lr"], beta1=beta1, beta2=beta2,
+                               weight_decay=group["weight_decay"], eps=group["eps"],
+                               amsgrad=False, maximize=False)
 
 
 class Learner:
@@ -128,6 +151,7 @@ class Learner:
             actor_opt=_adam(actor.parameters(), config.actor_lr),
             critic_opt=_adam(critic_groups, config.critic_lr),
         )
+        self._actor_step, self._critic_step = AdamStepper(self.state.actor_opt), AdamStepper(self.state.critic_opt)
         # Flat, matched parameter lists for the one-call soft update.
         self._targets = [*target_actor.parameters(), *target_critic.parameters()]
         self._onlines = [*actor.parameters(), *critic.parameters()]
@@ -159,9 +183,9 @@ class Learner:
             # Critic step (eq. 2-3): every head at the same replayed action a_j.
             q = s.critic(obs, action)
             c_loss = critic_loss(q, rewards, next_q, 1.0 - terminal, cfg.gamma)
-            s.critic_opt.zero_grad(set_to_none=True)
+            self._critic_step.zero_grad()
             c_loss.backward()
-            adam_step(s.critic_opt)
+            self._critic_step.step()
 
             # Actor step (eq. 4) through the updated critic (Lillicrap's Algorithm 1 order), so the
             # critic's trunk on s is recomputed, not reused from the critic step (~1% of an update).
@@ -171,9 +195,9 @@ class Learner:
                 trunk = s.critic.trunk(obs)
             q_pi = s.critic.heads(trunk, s.actor(obs), detach_params=True)
             a_loss = actor_loss(q_pi)
-            s.actor_opt.zero_grad(set_to_none=True)
+            self._actor_step.zero_grad()
             a_loss.backward()
-            adam_step(s.actor_opt)
+            self._actor_step.step()
 
         # Soft target update, one fused call over all parameters: t <- t + tau (w - t).
         with torch.no_grad():
@@ -252,4 +276,6 @@ class Learner:
         s = self.state
         for name in ("actor", "critic", "target_actor", "target_critic", "actor_opt", "critic_opt"):
             getattr(s, name).load_state_dict(state[name])
+        self._actor_step.reset()  # the optimisers' state tensors were replaced
+        self._critic_step.reset()
         s.num_updates = int(state["num_updates"])

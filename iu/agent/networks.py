@@ -261,7 +261,7 @@ class _CriticHeads(torch.autograd.Function):
         # tensor is stored; the backward pass recomputes the hidden layer.
         z_t = None if additive else z.t().contiguous()
         a_t = action.t().contiguous() if action.dim() == 2 else action.permute(1, 2, 0).contiguous()
-        u, c, v, d = u.contiguous(), c.contiguous(), v.contiguous(), d.contiguous()
+        # u, c, v, d are the module's parameters (or detached views of them): contiguous.
         q = kernels.critic_forward(z_t, a_t, u, c, v, d)  # (K, B)
         if additive:
             q.addmm_(v, z.t())  # + v_i . z
