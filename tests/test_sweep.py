@@ -162,6 +162,23 @@ def test_unfinished_run_is_resumed(tmp_path: Path, monkeypatch) -> None:
     assert {c["start"] for c in calls(tmp_path)[len(NAMES) + 1:]} == {400}
 
 
+def test_resumed_run_progress_starts_at_its_checkpoint(tmp_path: Path) -> None:
+    """progress.json runs ahead of the last checkpoint (the last evaluation row); a sweep that
+    resumes the run sets it back first, so its progress display never runs backwards."""
+    config = small(tmp_path)
+    run = plan(config.resolved())[0]
+    folder = Path(run.out)
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps(run.to_dict()))
+    (folder / "metrics.jsonl").write_text('{"step": 0}\n{"step": 200}\n')
+    (folder / "progress.json").write_text(json.dumps({"step": 300, "steps": 400, "test_reward": 0.5}))
+    (folder / "checkpoint.pt").write_bytes(b"")
+    sweep = sweep_module._Sweep(config.resolved(), [run], progress=False)
+    assert sweep.status[folder.name] == "resume"
+    assert json.loads((folder / "progress.json").read_text()) == {"step": 200, "steps": 400, "test_reward": 0.5}
+    assert sweep.display.done_steps() == 200
+
+
 def test_worker_processes_isolate_failures(tmp_path: Path, monkeypatch) -> None:
     names = [f"k{k}-fixed-s{s}" for s in range(2) for k in (1, 6)]
     monkeypatch.setenv("FAKE_FAIL", "k6-fixed-s1")

@@ -297,6 +297,24 @@ def _prepare_new(config: "TrainConfig") -> None:
             path.unlink()
 
 
+def _rewind_progress(config: "TrainConfig") -> None:
+    """A run to resume continues from its checkpoint, the step of its last evaluation row; its
+    progress.json may be ahead of that (it is written every 1000 steps). Set it back, so the
+    sweep's progress display starts from the steps that count and never runs backwards."""
+    from iu.experiments.checkpoint import write_json
+    from iu.experiments.train import METRICS_NAME, PROGRESS_NAME
+
+    run_dir = Path(config.out)
+    progress = _read_json(run_dir / PROGRESS_NAME)
+    try:
+        lines = [ln for ln in (run_dir / METRICS_NAME).read_text().splitlines() if ln.strip()]
+        step = int(json.loads(lines[-1])["step"]) if lines else 0
+    except (OSError, ValueError, KeyError):
+        return
+    if isinstance(progress, dict) and progress.get("step", 0) > step:
+        write_json(run_dir / PROGRESS_NAME, {**progress, "step": step})
+
+
 # --- running one run -------------------------------------------------------------------------
 
 
@@ -452,6 +470,9 @@ class _Sweep:
         self.dir = Path(config.out)
         self.runs = runs
         self.status = {Path(r.out).name: run_status(r) for r in runs}
+        for run in runs:
+            if self.status[Path(run.out).name] == "resume":
+                _rewind_progress(run)
         self.failures: dict[Path, str] = {}
         self.display = _Display(runs, progress)
         self.display.finished = sum(s == "done" for s in self.status.values())
