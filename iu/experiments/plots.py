@@ -40,7 +40,7 @@ CONFIG_NAME = "config.json"
 FORMATS = ("png", "pdf")
 SUMMARY_FIELDS = ["experiment", "schedule", "tasks", "label", "seeds", "step", "max_step",
                   "reward_mean", "reward_min", "reward_max", "success_mean", "success_min",
-                  "success_max", "initial_reward_mean"]
+                  "success_max", "initial_reward_mean", "all_heads_mean", "all_heads_initial_mean"]
 INTENTIONAL_COLOUR = "tab:red"
 
 
@@ -337,11 +337,12 @@ def summarise(runs: list[RunData]) -> list[dict]:
         if not group:
             continue
         common = set(group[0].step.tolist()).intersection(*(r.step.tolist() for r in group[1:]))
-        finals, successes = [], []
+        finals, successes, all_heads = [], [], []
         for run in group:
             idx = run.step.tolist().index(max(common)) if common else run.step.size - 1
             finals.append(run.reward[idx, run.intentional])
             successes.append(run.success[idx, run.intentional])
+            all_heads.append(np.mean(run.reward[idx]))
         table.append({
             "experiment": group[0].experiment,
             "schedule": schedule,
@@ -357,6 +358,10 @@ def summarise(runs: list[RunData]) -> list[dict]:
             "success_min": float(np.min(successes)),
             "success_max": float(np.max(successes)),
             "initial_reward_mean": float(np.mean([r.reward[0, r.intentional] for r in group])),
+            # every head's test reward, averaged over heads then seeds: how much of the whole
+            # task stream the run has learned (the schedules differ in this, too)
+            "all_heads_mean": float(np.mean(all_heads)),
+            "all_heads_initial_mean": float(np.mean([np.mean(r.reward[0]) for r in group])),
         })
     return table
 
@@ -372,16 +377,20 @@ def write_summary(table: list[dict], out_dir: Path, title: str) -> list[Path]:
 
     lines = [f"# {title}", "",
              "Intentional task's test reward (mean per step) at the common final step (the last "
-             "evaluation every seed has reached), over seeds; success at the episode's last step.",
+             "evaluation every seed has reached), over seeds; success at the episode's last step. "
+             "All heads: every head's test reward at that step, averaged over heads and seeds "
+             "(initial: at step 0).",
              "",
-             "| schedule | tasks | seeds | step | test reward mean | min | max | success | initial |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "| schedule | tasks | seeds | step | test reward mean | min | max | success | initial "
+             "| all heads | all heads initial |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for row in table:
         step = f"{row['step']}" + (f" (max {row['max_step']})" if row["max_step"] != row["step"] else "")
         lines.append(
             f"| {row['schedule']} | {row['label']} | {row['seeds']} | {step} | "
             f"{row['reward_mean']:.3f} | {row['reward_min']:.3f} | {row['reward_max']:.3f} | "
-            f"{row['success_mean']:.2f} | {row['initial_reward_mean']:.3f} |"
+            f"{row['success_mean']:.2f} | {row['initial_reward_mean']:.3f} | "
+            f"{row['all_heads_mean']:.3f} | {row['all_heads_initial_mean']:.3f} |"
         )
     md_path = out_dir / "summary.md"
     atomic_write_bytes(md_path, ("\n".join(lines) + "\n").encode())
