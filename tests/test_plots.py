@@ -168,3 +168,20 @@ def test_errors(tmp_path: Path) -> None:
         plots.plot_sweep(tmp_path)
     with pytest.raises(ValueError, match="not a run folder"):
         plots.plot_run(tmp_path)
+
+
+def test_a_step_evaluated_twice_keeps_its_last_row(tmp_path: Path) -> None:
+    """A metrics file with a repeated step (an evaluation redone on resume) reads as one row per
+    step, the later one; the half-written last line of a live run is still dropped."""
+    from iu.experiments.metrics import read_metrics_file
+
+    run = write_run(tmp_path / "run", tasks=1, seed=0, half_line=True)
+    lines = (run / "metrics.jsonl").read_text().splitlines(keepends=True)
+    redo = json.loads(lines[0])
+    redo["test_reward"] = [0.75]
+    (run / "metrics.jsonl").write_text(lines[0] + json.dumps(redo) + "\n" + "".join(lines[1:]))
+    rows = read_metrics_file(run / "metrics.jsonl")
+    assert [r["step"] for r in rows] == [200, 400, 600]
+    assert rows[0]["test_reward"] == [0.75]
+    data = plots.load_run_data(run)
+    assert data.step.tolist() == [200, 400, 600] and data.reward[0, 0] == 0.75

@@ -61,8 +61,10 @@ def test_resume_equals_an_uninterrupted_run(tmp_path):
     assert comparable(resumed) == comparable(whole)
 
 
-def test_resume_after_a_crash_drops_rows_past_the_checkpoint(tmp_path, monkeypatch):
-    """A run killed between checkpoints continues from the last one and matches a whole run."""
+@pytest.mark.parametrize("crash_at", [0, 400])
+def test_resume_after_a_crash_drops_rows_past_the_checkpoint(tmp_path, monkeypatch, crash_at):
+    """A run killed between checkpoints continues from the last one and matches a whole run
+    (crash_at 0: right after the initial evaluation, which is not repeated on resume)."""
     whole = read_metrics(train(tiny(tmp_path / "whole"), progress=False))
 
     import iu.experiments.train as train_module
@@ -73,8 +75,8 @@ def test_resume_after_a_crash_drops_rows_past_the_checkpoint(tmp_path, monkeypat
     def save_then_crash(path, payload):
         real_save(path, payload)
         calls["n"] += 1
-        if payload["step"] == 400:
-            raise KeyboardInterrupt  # the process dies right after the step-400 checkpoint
+        if payload["step"] == crash_at:
+            raise KeyboardInterrupt  # the process dies right after this checkpoint
 
     monkeypatch.setattr(train_module, "save_checkpoint", save_then_crash)
     with pytest.raises(KeyboardInterrupt):

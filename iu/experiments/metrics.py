@@ -10,7 +10,8 @@ METRICS_NAME = "metrics.jsonl"
 
 
 def read_metrics_file(path: Path) -> list[dict]:
-    """The rows of a metrics.jsonl; a half-written last line (a run killed mid-write) is dropped."""
+    """The rows of a metrics.jsonl; a half-written last line (a run killed mid-write) is dropped,
+    and a step that appears twice keeps its last row."""
     if not path.exists():
         return []
     lines = [line for line in path.read_text().splitlines() if line.strip()]
@@ -22,4 +23,10 @@ def read_metrics_file(path: Path) -> list[dict]:
             if i == len(lines) - 1:
                 break
             raise ValueError(f"{path} line {i + 1} is not valid JSON") from None
-    return rows
+    # A step evaluated twice (a run resumed from its step-0 checkpoint before that was fixed)
+    # keeps its last row, so every step appears once.
+    by_step = {}
+    for row in rows:
+        by_step.pop(row.get("step"), None)
+        by_step[row.get("step")] = row
+    return list(by_step.values()) if len(by_step) < len(rows) else rows

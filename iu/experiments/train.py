@@ -262,7 +262,7 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
             })
         return row["test_reward"][intentional]
 
-    if step == 0:  # the initial level of every head, before any learning
+    if step == 0 and not metrics_rows:  # the initial level of every head, before any learning
         last_test = evaluate_log_checkpoint()
     while step < config.steps:
         if episode_t == 0:
