@@ -185,3 +185,24 @@ def test_a_step_evaluated_twice_keeps_its_last_row(tmp_path: Path) -> None:
     assert rows[0]["test_reward"] == [0.75]
     data = plots.load_run_data(run)
     assert data.step.tolist() == [200, 400, 600] and data.reward[0, 0] == 0.75
+
+
+@pytest.mark.parametrize("values,unit,top", [
+    ([0.0, 1e-17, 0.0], False, plots.MIN_REWARD_SPAN),  # rounding noise is not blown up
+    ([0.0, 0.0015], True, 1.0),  # a per-head panel: the whole reward range
+    ([0.02, 0.12], False, 0.12),  # an intentional curve: up to its data
+    ([0.2, 1.4], True, 1.4),  # rewards above 1 are not cut off
+])
+def test_reward_axis_range(values, unit, top) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots()
+    ax.plot(range(len(values)), values)
+    plots._reward_ylim(ax, unit=unit)
+    low, high = ax.get_ylim()
+    plt.close(fig)
+    assert low < 0.0 <= min(values)
+    assert high == pytest.approx(top * 1.03, rel=1e-6)

@@ -224,13 +224,21 @@ def _draw_curve(ax, curve: Curve, label: str, colour) -> bool:
     return partial is not None
 
 
-def _reward_ylim(ax) -> None:
-    """From 0 (or below, for negative rewards) to the data's top; flat data against [0, 1]."""
+MIN_REWARD_SPAN = 0.05
+"""The smallest y range a reward axis shows: rounding noise (1e-17) or a reward of 0.001 is not
+blown up to fill a panel."""
+
+
+def _reward_ylim(ax, *, unit: bool = False) -> None:
+    """From 0 (or below, for negative rewards) to the data's top, at least MIN_REWARD_SPAN;
+    `unit`: [0, 1] when the data lies in it (the per-head panels, so they compare at a glance)."""
     lo, hi = ax.dataLim.intervaly
     if not (np.isfinite(lo) and np.isfinite(hi)):
         return
     bottom = min(0.0, lo)
-    top = hi if hi > bottom else max(1.0, bottom + 1.0)
+    top = max(hi, bottom + MIN_REWARD_SPAN)
+    if unit and bottom >= 0.0 and top <= 1.0:
+        top = 1.0
     pad = 0.03 * (top - bottom)
     ax.set_ylim(bottom - pad, top + pad)
 
@@ -304,7 +312,7 @@ def plot_heads(run: RunData, out_dir: Path) -> list[Path]:
             ax.plot(run.step, run.reward[:, i], color=colour, linewidth=2.0 if intentional else 1.2,
                     marker="o" if run.step.size == 1 else None, markersize=3)
             ax.axhline(run.reward[0, i], color="0.5", linestyle=":", linewidth=0.8)
-            _reward_ylim(ax)
+            _reward_ylim(ax, unit=True)
         if i + cols >= k:  # the lowest panel of its column carries the step labels
             ax.xaxis.set_tick_params(labelbottom=True)
         ax.set_title(run.task_names[i] + (" (intentional)" if intentional else ""), fontsize=7,
