@@ -1,13 +1,18 @@
 #!/usr/bin/env bash
 # Copy a sweep's small files (config.json, metrics.jsonl, sweep.json; no checkpoints) into
 # results/<name>/ and redraw its figures there: what docs/results.md reports and git keeps.
+# Extra run folders (from another sweep) are copied in beside the sweep's own runs, e.g. the
+# fixed-schedule 43-task run of fig5-left into the schedule comparison.
 #   scripts/snapshot_results.sh sweeps/fig3-left
+#   scripts/snapshot_results.sh sweeps/fig5-schedules sweeps/fig5-left/k43-fixed-s0
 set -euo pipefail
-sweep=${1:?usage: scripts/snapshot_results.sh SWEEP_DIR}
+sweep=${1:?usage: scripts/snapshot_results.sh SWEEP_DIR [EXTRA_RUN_DIR...]}
+shift
 dest=results/$(basename "$sweep")
 mkdir -p "$dest"
 cp "$sweep/sweep.json" "$dest/" 2>/dev/null || true
-for run in "$sweep"/*/; do
+for run in "$sweep"/*/ "$@"; do
+  run=${run%/}
   [ -f "$run/config.json" ] || continue
   mkdir -p "$dest/$(basename "$run")"
   cp "$run/config.json" "$run/metrics.jsonl" "$dest/$(basename "$run")/"

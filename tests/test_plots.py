@@ -206,3 +206,25 @@ def test_reward_axis_range(values, unit, top) -> None:
     plt.close(fig)
     assert low < 0.0 <= min(values)
     assert high == pytest.approx(top * 1.03, rel=1e-6)
+
+
+def test_summary_compares_groups_at_the_step_every_run_reached(sweep_dir: Path) -> None:
+    """k6-fixed seed 2 stopped at 400: summary-common.csv has every group at step 400, read
+    from the metrics at that step."""
+    plots.plot_sweep(sweep_dir)
+    rows = _rows(sweep_dir / "plots" / "summary-common.csv")
+    assert {(r["schedule"], int(r["tasks"])) for r in rows} == {(s, k) for s in ("fixed", "adaptive") for k in (1, 6)}
+    for row in rows:
+        assert int(row["step"]) == 400
+        tasks = int(row["tasks"])
+        want = np.mean([reward(tasks, seed, 400, 0) for seed in range(3)])
+        assert float(row["reward_mean"]) == pytest.approx(want, abs=1e-12)
+    assert "Every group at step 400" in (sweep_dir / "plots" / "summary.md").read_text()
+
+
+def test_no_common_table_when_every_group_ends_at_the_same_step(tmp_path: Path) -> None:
+    for tasks in (1, 6):
+        write_run(tmp_path / f"k{tasks}-fixed-s0", tasks=tasks, seed=0)
+    plots.plot_sweep(tmp_path)
+    assert not (tmp_path / "plots" / "summary-common.csv").exists()
+    assert "Every group at step" not in (tmp_path / "plots" / "summary.md").read_text()

@@ -335,9 +335,17 @@ def plot_heads(run: RunData, out_dir: Path) -> list[Path]:
 # --- the summary table ---------------------------------------------------------------------------
 
 
-def summarise(runs: list[RunData]) -> list[dict]:
+def common_step(runs: list[RunData]) -> int | None:
+    """The last evaluation step that every run has reached (None if they share none)."""
+    steps = [set(r.step.tolist()) for r in runs if r.step.size]
+    common = set.intersection(*steps) if steps else set()
+    return int(max(common)) if common else None
+
+
+def summarise(runs: list[RunData], at_step: int | None = None) -> list[dict]:
     """Per schedule and task count: the intentional head at the common final step (the last
-    evaluation step every seed with metrics has reached), over seeds."""
+    evaluation step every seed with metrics has reached), over seeds. With `at_step`, every
+    group at that step instead (`common_step(runs)`: task counts compared at equal budgets)."""
     table = []
     order = {s: i for i, s in enumerate(_schedules(runs))}
     for (schedule, tasks), group in sorted(_group(runs).items(), key=lambda kv: (order[kv[0][0]], kv[0][1])):
@@ -345,6 +353,10 @@ def summarise(runs: list[RunData]) -> list[dict]:
         if not group:
             continue
         common = set(group[0].step.tolist()).intersection(*(r.step.tolist() for r in group[1:]))
+        if at_step is not None:
+            if at_step not in common:
+                continue
+            common = {at_step}
         finals, successes, all_heads = [], [], []
         for run in group:
             idx = run.step.tolist().index(max(common)) if common else run.step.size - 1
@@ -374,22 +386,18 @@ def summarise(runs: list[RunData]) -> list[dict]:
     return table
 
 
-def write_summary(table: list[dict], out_dir: Path, title: str) -> list[Path]:
+def _csv(table: list[dict], path: Path) -> Path:
     buf = io.StringIO()
     writer = csv.DictWriter(buf, fieldnames=SUMMARY_FIELDS, lineterminator="\n")
     writer.writeheader()
     for row in table:
         writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in row.items()})
-    csv_path = out_dir / "summary.csv"
-    atomic_write_bytes(csv_path, buf.getvalue().encode())
+    atomic_write_bytes(path, buf.getvalue().encode())
+    return path
 
-    lines = [f"# {title}", "",
-             "Intentional task's test reward (mean per step) at the common final step (the last "
-             "evaluation every seed has reached), over seeds; success at the episode's last step. "
-             "All heads: every head's test reward at that step, averaged over heads and seeds "
-             "(initial: at step 0).",
-             "",
-             "| schedule | tasks | seeds | step | test reward mean | min | max | success | initial "
+
+def _md_rows(table: list[dict]) -> list[str]:
+    lines = ["| schedule | tasks | seeds | step | test reward mean | min | max | success | initial "
              "| all heads | all heads initial |",
              "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for row in table:
@@ -400,9 +408,27 @@ def write_summary(table: list[dict], out_dir: Path, title: str) -> list[Path]:
             f"{row['success_mean']:.2f} | {row['initial_reward_mean']:.3f} | "
             f"{row['all_heads_mean']:.3f} | {row['all_heads_initial_mean']:.3f} |"
         )
+    return lines
+
+
+def write_summary(table: list[dict], out_dir: Path, title: str,
+                  common: list[dict] | None = None) -> list[Path]:
+    """summary.csv and summary.md from `summarise(runs)`; with `common` (`summarise(runs,
+    at_step=common_step(runs))`) also summary-common.csv and a second table in summary.md."""
+    written = [_csv(table, out_dir / "summary.csv")]
+    lines = [f"# {title}", "",
+             "Intentional task's test reward (mean per step) at the common final step (the last "
+             "evaluation every seed has reached), over seeds; success at the episode's last step. "
+             "All heads: every head's test reward at that step, averaged over heads and seeds "
+             "(initial: at step 0).",
+             "", *_md_rows(table)]
+    if common:
+        written.append(_csv(common, out_dir / "summary-common.csv"))
+        lines += ["", f"Every group at step {common[0]['step']}, the last evaluation that every run "
+                  "of this folder has reached (equal budgets):", "", *_md_rows(common)]
     md_path = out_dir / "summary.md"
     atomic_write_bytes(md_path, ("\n".join(lines) + "\n").encode())
-    return [csv_path, md_path]
+    return [*written, md_path]
 
 
 # --- entry points ------------------------------------------------------------------------------
@@ -439,7 +465,12 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None,
         candidates = sorted((r for r in runs if r.schedule == schedule), key=lambda r: (-r.tasks, r.seed))
         written += plot_heads(candidates[0], out)
     title = f"{runs[0].experiment}: {runs[0].intentional_task} ({sweep_dir})"
-    written += write_summary(summarise(runs), out, title)
+    table = summarise(runs)
+    step = common_step(runs)
+    # The second table only where the groups' final steps differ (else it repeats the first).
+    common = summarise(runs, at_step=step) if step is not None and any(
+        row["step"] != step for row in table) else None
+    written += write_summary(table, out, title, common)
     return written
 
 
