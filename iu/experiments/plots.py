@@ -10,7 +10,10 @@
 - `heads-<run>`: every head's test reward of one run (figure 4), the intentional head in red,
   with its first evaluation dotted (the "initial level" each head should improve on);
 - `summary.csv` and `summary.md`: per schedule and task count, the intentional task's final
-  test reward (mean, min, max over seeds), its success, the seeds and the steps reached.
+  test reward (mean, min, max over seeds), its success, the seeds and the steps reached, and
+  every head's mean test reward; where the groups end at different steps, also
+  `summary-common.csv` (and a second table in summary.md): every group at the last step that
+  every run of the folder has reached, so that task counts compare at equal budgets.
 
 Runs of different lengths (an unfinished run) are aligned on their evaluation steps: at each
 step the mean, min and max are over the seeds that have reached it; the curve is solid where
