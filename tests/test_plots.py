@@ -228,3 +228,15 @@ def test_no_common_table_when_every_group_ends_at_the_same_step(tmp_path: Path) 
     plots.plot_sweep(tmp_path)
     assert not (tmp_path / "plots" / "summary-common.csv").exists()
     assert "Every group at step" not in (tmp_path / "plots" / "summary.md").read_text()
+
+
+def test_max_step_cuts_every_run_to_one_budget(sweep_dir: Path, tmp_path: Path) -> None:
+    out = tmp_path / "cut"
+    plots.plot_sweep(sweep_dir, out, max_step=400)
+    rows = _rows(out / "summary.csv")
+    assert {int(r["step"]) for r in rows} == {400} and {int(r["max_step"]) for r in rows} == {400}
+    assert not (out / "summary-common.csv").exists()  # every group now ends at 400
+    with pytest.raises(ValueError, match="max_step"):
+        plots.plot_sweep(sweep_dir, out, max_step=-1)
+    with pytest.raises(ValueError, match="no evaluations"):
+        plots.plot_run(sweep_dir / "k1-fixed-s0", out, max_step=100)

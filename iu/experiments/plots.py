@@ -31,6 +31,7 @@ import csv
 import io
 import json
 import math
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,6 +71,12 @@ class RunData:
     @property
     def intentional_task(self) -> str:
         return self.task_names[self.intentional]
+
+    def up_to(self, max_step: int) -> "RunData":
+        """The evaluations at steps <= max_step only."""
+        keep = self.step <= max_step
+        return dataclasses.replace(self, step=self.step[keep], reward=self.reward[keep],
+                                   success=self.success[keep])
 
 
 def read_metrics_rows(run_dir: str | Path) -> list[dict]:
@@ -437,22 +444,32 @@ def write_summary(table: list[dict], out_dir: Path, title: str,
 # --- entry points ------------------------------------------------------------------------------
 
 
-def plot_run(run_dir: str | Path, out_dir: str | Path | None = None) -> list[Path]:
-    """Figure 4 of one run (every head's test reward) into `out_dir` (default the run folder)."""
+def plot_run(run_dir: str | Path, out_dir: str | Path | None = None,
+             max_step: int | None = None) -> list[Path]:
+    """Figure 4 of one run (every head's test reward) into `out_dir` (default the run folder),
+    with `max_step`: its evaluations up to that step only."""
     run = load_run_data(run_dir)
+    if max_step is not None:
+        run = run.up_to(max_step)
     if not run.step.size:
         raise ValueError(f"{run_dir} has no evaluations yet (empty {METRICS_NAME})")
     return plot_heads(run, Path(out_dir) if out_dir is not None else Path(run_dir))
 
 
 def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None,
-               run: str | Path | None = None) -> list[Path]:
+               run: str | Path | None = None, max_step: int | None = None) -> list[Path]:
     """Every figure and the summary of a sweep folder; returns the files written.
 
     `out_dir` defaults to `<sweep_dir>/plots`; `run` picks the run of the per-head figure
-    (default: the largest task count, seed 0, of the first schedule)."""
+    (default: the largest task count, seed 0, of the first schedule); `max_step` leaves out
+    the evaluations after that step (every run cut to one budget)."""
     sweep_dir = Path(sweep_dir)
-    runs = [r for r in load_sweep(sweep_dir) if r.step.size]
+    if max_step is not None and (isinstance(max_step, bool) or not isinstance(max_step, int) or max_step < 0):
+        raise ValueError(f"max_step must be a non-negative integer, got {max_step!r}")
+    runs = load_sweep(sweep_dir)
+    if max_step is not None:
+        runs = [r.up_to(max_step) for r in runs]
+    runs = [r for r in runs if r.step.size]
     if not runs:
         raise ValueError(f"no run in {sweep_dir} has evaluations yet")
     out = Path(out_dir) if out_dir is not None else sweep_dir / "plots"
@@ -462,7 +479,7 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None,
         written += plot_intentional(runs, out, schedule)
     written += plot_schedules(runs, out)
     if run is not None:
-        written += plot_run(run, out)
+        written += plot_run(run, out, max_step)
     else:
         schedule = _schedules(runs)[0]
         candidates = sorted((r for r in runs if r.schedule == schedule), key=lambda r: (-r.tasks, r.seed))
@@ -491,6 +508,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "run folder, the run folder)")
     p.add_argument("--run", metavar="RUN_DIR", help="run of the per-head figure (default the "
                    "largest task count, seed 0)")
+    p.add_argument("--max-step", type=int, metavar="S", help="leave out evaluations after step S "
+                   "(compare every run at one budget)")
     return p
 
 
@@ -498,9 +517,9 @@ def main(args: argparse.Namespace) -> int:
     """`iu plot`: print the files written, one a line."""
     target = Path(args.sweep)
     if (target / CONFIG_NAME).is_file():
-        files = plot_run(target, args.out)
+        files = plot_run(target, args.out, args.max_step)
     else:
-        files = plot_sweep(target, args.out, args.run)
+        files = plot_sweep(target, args.out, args.run, args.max_step)
     for path in files:
         print(path)
     return 0
