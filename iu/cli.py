@@ -147,12 +147,28 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str], list[str]]:
     return parser, agent_fields, train_fields
 
 
+def _interrupt_on_signals() -> None:
+    """SIGTERM and SIGINT both end a command as Ctrl-C does: a sweep stops its workers and
+    records the interruption, a run keeps its last checkpoint. (A job started with `&` from a
+    script inherits SIGINT ignored, and a plain `kill` sends SIGTERM, which would otherwise end
+    the driver at once and leave a sweep's workers training on their own.)"""
+    import signal
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, interrupt)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser, agent_fields, train_fields = build_parser()
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return 0
+    if argv is None:  # the real command line, not a test calling main()
+        _interrupt_on_signals()
     try:
         if args.command == "tasks":
             return _cmd_tasks(args)

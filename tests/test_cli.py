@@ -135,3 +135,46 @@ def test_video_of_an_unknown_task_is_a_clear_error(trained_run, capsys):
     assert main(["video", str(trained_run), "--task", "near(fist, green)"]) == 2
     err = capsys.readouterr().err
     assert "not one of this run's 6 tasks" in err or "green" in err
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the worker processes")
+def test_a_terminated_sweep_stops_its_workers(tmp_path):
+    """`kill` (SIGTERM) on a sweep started in the background (SIGINT ignored, as `&` in a script
+    leaves it) interrupts it like Ctrl-C: its worker processes end too, none trains on alone."""
+    import signal
+    import time
+    from pathlib import Path
+
+    out = tmp_path / "sweep"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "iu.cli", "sweep", "--experiment", "fig3-left", "--tasks", "1",
+         "--seeds", "2", "--steps", "100000", "--eval-every", "10000", "--workers", "2", "--out", str(out)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        deadline = time.time() + 180
+        while time.time() < deadline and not all(
+                (out / f"k1-fixed-s{s}" / "config.json").exists() for s in (0, 1)):
+            time.sleep(0.5)
+        children_file = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+        children = [int(p) for p in children_file.read_text().split()]
+        assert len(children) >= 2  # the two workers (and multiprocessing's resource tracker)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err
+    assert "interrupted" in err
+    assert set(json.loads((out / "sweep.json").read_text())["status"].values()) == {"interrupted"}
+
+    def alive(pid: int) -> bool:
+        try:
+            return Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0] != "Z"
+        except OSError:
+            return False
+
+    deadline = time.time() + 20
+    while time.time() < deadline and any(alive(p) for p in children):
+        time.sleep(0.2)
+    assert not any(alive(p) for p in children)

@@ -294,3 +294,17 @@ def test_ray_task_returns_the_small_files_for_the_driver(tmp_path: Path) -> None
     mtime = (Path(local.out) / "metrics.jsonl").stat().st_mtime_ns
     sweep_module.apply_result(local, result)  # the same content is not rewritten
     assert (Path(local.out) / "metrics.jsonl").stat().st_mtime_ns == mtime
+
+
+def test_a_second_sweep_on_the_same_folder_is_refused(tmp_path: Path) -> None:
+    """While one sweep holds the folder, the same command again fails at once, naming it, and
+    trains nothing; once the first has ended the folder is free again."""
+    from iu.experiments.files import LOCK_NAME, exclusive_lock
+
+    tmp_path.mkdir(exist_ok=True)
+    with exclusive_lock(tmp_path / LOCK_NAME, "held"):
+        with pytest.raises(ValueError, match=f"sweep folder {tmp_path} is in use by another process"):
+            run_sweep(small(tmp_path), progress=False, train_fn=fake_train)
+        assert calls(tmp_path) == []
+    run_sweep(small(tmp_path), progress=False, train_fn=fake_train)
+    assert len(calls(tmp_path)) == len(NAMES)

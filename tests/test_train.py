@@ -129,3 +129,18 @@ def test_a_custom_task_list_replaces_the_preset_stream(tmp_path):
     config = json.loads((run / "config.json").read_text())
     assert config["task_names"] == ["near(fist, red)", "far(fist, blue)"]
     assert config["intentional_index"] == 0
+
+
+def test_a_run_folder_in_training_is_refused_to_a_second_trainer(tmp_path):
+    """Two trainers on one run folder would interleave checkpoints and metrics: the second is
+    refused at once (its lock is the run folder's .lock, which the emptiness check ignores)."""
+    from iu.experiments.files import LOCK_NAME, exclusive_lock
+
+    run = tmp_path / "run"
+    run.mkdir()
+    with exclusive_lock(run / LOCK_NAME, "held"):
+        with pytest.raises(ValueError, match="is in use by another process"):
+            train(tiny(run), progress=False)
+    assert [p.name for p in run.iterdir()] == [LOCK_NAME]
+    train(tiny(run, steps=400), progress=False)  # free again; the lock file alone is "empty"
+    assert [r["step"] for r in read_metrics(run)] == [0, 400]

@@ -42,6 +42,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 from iu.experiments import presets
+from iu.experiments.files import LOCK_NAME, exclusive_lock
 
 if TYPE_CHECKING:  # imported lazily: `iu --help` should not pay for torch
     from iu.agent import AgentConfig
@@ -537,8 +538,16 @@ def run_sweep(config: SweepConfig, progress: bool = True, *, train_fn: Callable 
     runs = plan(config)
     for run in runs:
         _check_same_run(run)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # One sweep per folder: the same command started twice would train every run twice over.
+    with exclusive_lock(out / LOCK_NAME, f"sweep folder {out}"):
+        return _run_sweep_locked(config, runs, progress, train_fn)
+
+
+def _run_sweep_locked(config: SweepConfig, runs: list["TrainConfig"], progress: bool,
+                      train_fn: Callable | None) -> Path:
     sweep = _Sweep(config, runs, progress)
-    sweep.dir.mkdir(parents=True, exist_ok=True)
     sweep.write_manifest()
     try:
         todo = sweep.todo()

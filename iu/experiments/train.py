@@ -28,6 +28,7 @@ from iu.experiments.checkpoint import (
     write_json,
 )
 from iu.experiments.evaluate import Evaluator
+from iu.experiments.files import LOCK_NAME, exclusive_lock
 from iu.experiments.metrics import METRICS_NAME, read_metrics_file
 
 CONFIG_NAME = "config.json"
@@ -173,11 +174,22 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     config.validate(episode_steps)
     run_dir = Path(config.out)
     ckpt_path = run_dir / CHECKPOINT_NAME
-    if not resume and run_dir.exists() and any(run_dir.iterdir()):
+    if not resume and run_dir.exists() and any(p.name != LOCK_NAME for p in run_dir.iterdir()):
         raise ValueError(f"run folder {run_dir} is not empty; continue it with --resume {run_dir}")
     if resume and not ckpt_path.exists() and _read_metrics(run_dir / METRICS_NAME, config.steps):
         raise ValueError(f"{run_dir} has metrics but no checkpoint to resume from")
+    # One trainer per run folder: a second process (a sweep started twice) is refused at once
+    # instead of interleaving its checkpoints and metrics with the first one's.
+    run_dir.mkdir(parents=True, exist_ok=True)
+    with exclusive_lock(run_dir / LOCK_NAME, f"run folder {run_dir}"):
+        return _train_locked(config, env, make_env, resume, progress)
 
+
+def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bool) -> Path:
+    """The body of `train`, with the run folder's lock held."""
+    run_dir = Path(config.out)
+    ckpt_path = run_dir / CHECKPOINT_NAME
+    episode_steps = env.config.episode_steps
     if config.threads:
         torch.set_num_threads(config.threads)
     num_heads = len(env.task_names)
