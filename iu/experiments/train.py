@@ -93,6 +93,11 @@ class TrainConfig:
             raise ValueError(f"threads must be >= 0, got {self.threads}")
         if self.scale is not None and self.scale <= 0:
             raise ValueError(f"scale must be positive, got {self.scale}")
+        from iu.agent import SCHEDULES
+
+        if self.schedule not in SCHEDULES:
+            raise ValueError(f"unknown behaviour schedule {self.schedule!r}; choose from "
+                             f"{', '.join(SCHEDULES)}")
 
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
@@ -180,9 +185,18 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
         raise ValueError(f"{run_dir} has metrics but no checkpoint to resume from")
     # One trainer per run folder: a second process (a sweep started twice) is refused at once
     # instead of interleaving its checkpoints and metrics with the first one's.
+    created = not run_dir.exists()
     run_dir.mkdir(parents=True, exist_ok=True)
-    with exclusive_lock(run_dir / LOCK_NAME, f"run folder {run_dir}"):
-        return _train_locked(config, env, make_env, resume, progress)
+    try:
+        with exclusive_lock(run_dir / LOCK_NAME, f"run folder {run_dir}"):
+            return _train_locked(config, env, make_env, resume, progress)
+    except BaseException:
+        # A run that failed before writing anything leaves no folder behind (bad input loses
+        # nothing and adds nothing).
+        if created and [p.name for p in run_dir.iterdir()] == [LOCK_NAME]:
+            (run_dir / LOCK_NAME).unlink()
+            run_dir.rmdir()
+        raise
 
 
 def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bool) -> Path:
