@@ -770,7 +770,10 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--no-save-replay", dest="save_replay", action="store_false",
                    help="leave the replay buffer out of checkpoints (smaller; a resume is then not exact)")
     p.add_argument("--workers", type=int, default=None, metavar="W",
-                   help="runs at a time (default: the number of CPUs); 1 runs them in this process")
+                   help="runs at a time (default: the number of CPUs); 1 runs them in this "
+                   "process. Runs start in order (seed 0 of every task count first); with more "
+                   "workers than CPUs every run advances at once (one torch thread each), so the "
+                   "seeds of an unfinished sweep stay level")
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help='run on Ray: alone, a local Ray with W CPUs; or a cluster address such as '
                    '"auto" or "ray://head:10001" (checkpoints stay on the nodes\' disks)')
