@@ -178,12 +178,17 @@ SCHEDULES: dict[str, Callable[..., Schedule]] = {
 }
 
 
+def check_schedule_name(name: str) -> None:
+    """ValueError unless `name` is one of `SCHEDULES`."""
+    if name not in SCHEDULES:
+        raise ValueError(f"unknown behaviour schedule {name!r}; choose from {', '.join(SCHEDULES)}")
+
+
 def make_schedule(name: str, num_heads: int, intentional: int,
                   rng: np.random.Generator | int | None = None, **options) -> Schedule:
     """The schedule called `name` (one of `SCHEDULES`); `options` go to its constructor
     (`adaptive`: temperature, intentional_prob)."""
-    if name not in SCHEDULES:
-        raise ValueError(f"unknown behaviour schedule {name!r}; choose from {', '.join(SCHEDULES)}")
+    check_schedule_name(name)
     try:
         return SCHEDULES[name](num_heads, intentional, rng, **options)
     except TypeError as e:  # an option this schedule does not take

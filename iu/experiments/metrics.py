@@ -25,8 +25,4 @@ def read_metrics_file(path: Path) -> list[dict]:
             raise ValueError(f"{path} line {i + 1} is not valid JSON") from None
     # A step evaluated twice (a run resumed from its step-0 checkpoint before that was fixed)
     # keeps its last row, so every step appears once.
-    by_step = {}
-    for row in rows:
-        by_step.pop(row.get("step"), None)
-        by_step[row.get("step")] = row
-    return list(by_step.values()) if len(by_step) < len(rows) else rows
+    return list({row.get("step"): row for row in rows}.values())

@@ -28,10 +28,10 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import io
 import json
 import math
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -362,14 +362,14 @@ def summarise(runs: list[RunData], at_step: int | None = None) -> list[dict]:
         group = [r for r in group if r.step.size]
         if not group:
             continue
-        common = set(group[0].step.tolist()).intersection(*(r.step.tolist() for r in group[1:]))
+        step = common_step(group)
         if at_step is not None:
-            if at_step not in common:
+            if not all(at_step in r.step for r in group):
                 continue
-            common = {at_step}
+            step = at_step
         finals, successes, all_heads = [], [], []
         for run in group:
-            idx = run.step.tolist().index(max(common)) if common else run.step.size - 1
+            idx = run.step.tolist().index(step) if step is not None else run.step.size - 1
             finals.append(run.reward[idx, run.intentional])
             successes.append(run.success[idx, run.intentional])
             all_heads.append(np.mean(run.reward[idx]))
@@ -379,7 +379,7 @@ def summarise(runs: list[RunData], at_step: int | None = None) -> list[dict]:
             "tasks": tasks,
             "label": curve_label(tasks),
             "seeds": len(group),
-            "step": int(max(common)) if common else int(min(r.step[-1] for r in group)),
+            "step": step if step is not None else int(min(r.step[-1] for r in group)),
             "max_step": int(max(r.step[-1] for r in group)),
             "reward_mean": float(np.mean(finals)),
             "reward_min": float(np.min(finals)),

@@ -241,20 +241,23 @@ def _read_json(path: Path) -> Any:
 
 def run_step(run_dir: str | Path) -> int:
     """The last step a run folder has reached: progress.json, else the last metrics row, else 0."""
-    from iu.experiments.train import METRICS_NAME, PROGRESS_NAME
+    from iu.experiments.train import PROGRESS_NAME
 
     run_dir = Path(run_dir)
     progress = _read_json(run_dir / PROGRESS_NAME)
     step = int(progress["step"]) if isinstance(progress, dict) and "step" in progress else 0
-    metrics = run_dir / METRICS_NAME
-    if metrics.is_file():
-        try:
-            lines = [line for line in metrics.read_text().splitlines() if line.strip()]
-            if lines:
-                step = max(step, int(json.loads(lines[-1])["step"]))
-        except (OSError, ValueError, KeyError):
-            pass
-    return step
+    return max(step, _last_evaluated_step(run_dir) or 0)
+
+
+def _last_evaluated_step(run_dir: Path) -> int | None:
+    """The step of metrics.jsonl's last row (the last checkpoint's), or None if unreadable."""
+    from iu.experiments.train import METRICS_NAME
+
+    try:
+        lines = [line for line in (run_dir / METRICS_NAME).read_text().splitlines() if line.strip()]
+        return int(json.loads(lines[-1])["step"]) if lines else 0
+    except (OSError, ValueError, KeyError):
+        return None
 
 
 def run_status(config: "TrainConfig") -> str:
@@ -303,16 +306,12 @@ def _rewind_progress(config: "TrainConfig") -> None:
     progress.json may be ahead of that (it is written every 1000 steps). Set it back, so the
     sweep's progress display starts from the steps that count and never runs backwards."""
     from iu.experiments.checkpoint import write_json
-    from iu.experiments.train import METRICS_NAME, PROGRESS_NAME
+    from iu.experiments.train import PROGRESS_NAME
 
     run_dir = Path(config.out)
     progress = _read_json(run_dir / PROGRESS_NAME)
-    try:
-        lines = [ln for ln in (run_dir / METRICS_NAME).read_text().splitlines() if ln.strip()]
-        step = int(json.loads(lines[-1])["step"]) if lines else 0
-    except (OSError, ValueError, KeyError):
-        return
-    if isinstance(progress, dict) and progress.get("step", 0) > step:
+    step = _last_evaluated_step(run_dir)
+    if step is not None and isinstance(progress, dict) and progress.get("step", 0) > step:
         write_json(run_dir / PROGRESS_NAME, {**progress, "step": step})
 
 

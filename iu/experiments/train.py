@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from iu.agent import AgentConfig, Learner, OrnsteinUhlenbeck, ReplayBuffer, make_schedule
+from iu.agent.behaviour import check_schedule_name
 from iu.experiments import presets
 from iu.experiments.checkpoint import (
     CHECKPOINT_NAME,
@@ -93,11 +94,7 @@ class TrainConfig:
             raise ValueError(f"threads must be >= 0, got {self.threads}")
         if self.scale is not None and self.scale <= 0:
             raise ValueError(f"scale must be positive, got {self.scale}")
-        from iu.agent import SCHEDULES
-
-        if self.schedule not in SCHEDULES:
-            raise ValueError(f"unknown behaviour schedule {self.schedule!r}; choose from "
-                             f"{', '.join(SCHEDULES)}")
+        check_schedule_name(self.schedule)
 
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
