@@ -98,7 +98,7 @@ def test_head_functions_gradcheck(form):
     g = _gen(8)
     K, H, A, B = 3, 5, 2, 4
     r = lambda *shape: torch.randn(*shape, generator=g, dtype=torch.float64).requires_grad_()
-    assert torch.autograd.gradcheck(_ActorHeads.apply, (r(B, H), r(K, H, H), r(K, H), r(K, A, H), r(K, A)))
+    assert torch.autograd.gradcheck(_ActorHeads.apply, (r(B, H), r(K, H, H), r(K, H), r(K, A, H), r(K, A), None))
     for action in (r(B, A), r(B, K, A)):
         args = (r(B, H), action, r(K, H, A), r(K, H), r(K, H), r(K), form == "additive")
         assert torch.autograd.gradcheck(_CriticHeads.apply, args)
@@ -298,24 +298,39 @@ def test_state_dict_round_trip_gives_identical_updates():
 
 
 def test_update_as_tensors_and_bfloat16():
-    from iu.agent.networks import matmul_precision
-
     learner = Learner(_small_config(precision="bfloat16"), OBS, ACT, 3, seed=0)
     fp32 = Learner(_small_config(), OBS, ACT, 3, seed=0)
-    backend = torch.backends.mkldnn.matmul
-    before = backend.fp32_precision
     for i in range(5):
         m = learner.update(_batch(16, 3, seed=i), as_tensors=True)
         m32 = fp32.update(_batch(16, 3, seed=i))
-    assert backend.fp32_precision == before  # restored after every update
     assert set(m) == {"critic_loss", "actor_loss", "q_mean"}
     assert all(isinstance(v, torch.Tensor) and v.dim() == 0 and torch.isfinite(v) for v in m.values())
-    assert all(p.dtype == torch.float32 for p in learner.state.actor.parameters())
-    # bf16-rounded matmul inputs: close to, not equal to, the float32 learner.
+    for net in ("actor", "critic", "target_actor", "target_critic"):  # float32 master weights
+        assert all(p.dtype == torch.float32 for p in getattr(learner.state, net).parameters())
+    assert all(s["exp_avg"].dtype == torch.float32 for s in learner.state.actor_opt.state.values())
+    # bf16-rounded layer-3 products: close to, not equal to, the float32 learner.
     assert m["critic_loss"].item() == pytest.approx(m32["critic_loss"], rel=0.05)
-    with matmul_precision("bfloat16"):
-        assert backend.fp32_precision in ("bf16", before)  # "bf16" where this torch supports it
-    assert backend.fp32_precision == before
+    assert _max_diff(learner.state.actor.parameters(), fp32.state.actor.parameters()) > 0
+
+
+def test_bfloat16_actor_heads_match_float32_within_bf16_rounding():
+    """The bf16 layer-3 products give the float32 actions and gradients to bf16's precision
+    (8 significant bits: relative errors near 2^-8), in float32 tensors."""
+    K, B = 5, 32
+    actor = Actor(OBS, ACT, K, hidden=64, generator=_gen(0))
+    obs = torch.randn(B, OBS, generator=_gen(1))
+    g = torch.randn(B, K, ACT, generator=_gen(2))
+    grads = {}
+    for dtype in (None, torch.bfloat16):
+        actor.matmul_dtype = dtype
+        actor.zero_grad()
+        a = actor(obs)
+        (a * g).sum().backward()
+        grads[dtype] = (a.detach(), *(p.grad.clone() for p in (actor.w1, actor.w3, actor.b3, actor.w4)))
+    for x32, x16 in zip(grads[None], grads[torch.bfloat16]):
+        assert x16.dtype == torch.float32
+        err = (x16 - x32).abs().max() / x32.abs().max()
+        assert 0 < err < 0.03, err  # rounded (not exact), and only by bf16 rounding
 
 
 # ---------------------------------------------------------------- config

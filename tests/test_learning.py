@@ -18,12 +18,14 @@ from iu.experiments.train import TrainConfig, train
 
 
 @pytest.mark.slow
-def test_unintentional_heads_learn_off_policy(tmp_path):
+@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
+def test_unintentional_heads_learn_off_policy(tmp_path, precision):
+    """Also the learning test that the bfloat16 path must pass unchanged (issue 5)."""
     run = train(
         TrainConfig(
             experiment="fig3-left", tasks=18, steps=4_000, eval_every=4_000, eval_episodes=10,
             eval_episodes_intentional=10, out=str(tmp_path / "run"), threads=1, save_replay=False,
-            agent=AgentConfig(replay_size=10_000),
+            agent=AgentConfig(replay_size=10_000, precision=precision),
         ),
         progress=False,
     )

@@ -67,10 +67,10 @@ class AgentConfig:
     """Torch device of the networks and of sampled batches."""
 
     precision: str = "float32"
-    """"float32" (default) or "bfloat16": the update's matmuls in the actor and the critic's
-    state trunk take bf16-rounded inputs with fp32 accumulation (oneDNN; AMX where the CPU has
-    it). Parameters, activations, optimiser state, the critic's per-head layers (Q itself) and
-    the losses stay float32."""
+    """"float32" (default) or "bfloat16": the actor's per-head layer-3 products (the update's
+    largest matmuls: forward, input and weight gradients, online and target actor) run on bf16
+    copies of their inputs (AMX where the CPU has it). Parameters, gradients, activations,
+    optimiser state, the critic (Q itself) and the losses stay float32."""
 
     def __post_init__(self) -> None:
         def positive_int(name: str) -> None:

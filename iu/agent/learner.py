@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import ctypes
 import dataclasses
@@ -14,7 +13,7 @@ import torch
 
 from iu.agent.config import AgentConfig
 from iu.agent.losses import actor_loss, critic_loss
-from iu.agent.networks import Actor, Critic, matmul_precision
+from iu.agent.networks import Actor, Critic
 from iu.agent.replay import Batch
 
 
@@ -138,6 +137,7 @@ class Learner:
         actor = Actor(obs_dim, action_dim, num_heads, config.actor_hidden, generator=gen).to(self.device)
         critic = Critic(obs_dim, action_dim, num_heads, config.critic_hidden, config.critic_form,
                         generator=gen).to(self.device)
+        actor.matmul_dtype = torch.bfloat16 if config.precision == "bfloat16" else None
         target_actor, target_critic = copy.deepcopy(actor), copy.deepcopy(critic)
         for p in (*target_actor.parameters(), *target_critic.parameters()):
             p.requires_grad_(False)
@@ -160,11 +160,6 @@ class Learner:
 
     # ------------------------------------------------------------------ updates
 
-    def _precision(self):
-        if self.config.precision == "bfloat16":
-            return matmul_precision("bfloat16")
-        return contextlib.nullcontext()
-
     def update(self, batch: Batch, *, as_tensors: bool = False) -> dict[str, Any]:
         """One update from `batch`; returns `critic_loss`, `actor_loss` and `q_mean` (the
         replayed-action Q averaged over batch and heads) as floats.
@@ -175,29 +170,28 @@ class Learner:
         """
         s, cfg = self.state, self.config
         obs, action, rewards, next_obs, terminal = batch
-        with self._precision():
-            with torch.no_grad():
-                # Target Q'_i(s', mu'_i(s')) of every head at its own target action (eq. 2).
-                next_q = s.target_critic(next_obs, s.target_actor(next_obs))
+        with torch.no_grad():
+            # Target Q'_i(s', mu'_i(s')) of every head at its own target action (eq. 2).
+            next_q = s.target_critic(next_obs, s.target_actor(next_obs))
 
-            # Critic step (eq. 2-3): every head at the same replayed action a_j.
-            q = s.critic(obs, action)
-            c_loss = critic_loss(q, rewards, next_q, 1.0 - terminal, cfg.gamma)
-            self._critic_step.zero_grad()
-            c_loss.backward()
-            self._critic_step.step()
+        # Critic step (eq. 2-3): every head at the same replayed action a_j.
+        q = s.critic(obs, action)
+        c_loss = critic_loss(q, rewards, next_q, 1.0 - terminal, cfg.gamma)
+        self._critic_step.zero_grad()
+        c_loss.backward()
+        self._critic_step.step()
 
-            # Actor step (eq. 4) through the updated critic (Lillicrap's Algorithm 1 order), so the
-            # critic's trunk on s is recomputed, not reused from the critic step (~1% of an update).
-            # The trunk has no path to the actor, so it runs without autograd; the per-head part
-            # sees detached parameters: the gradient reaches the actor through the actions only.
-            with torch.no_grad():
-                trunk = s.critic.trunk(obs)
-            q_pi = s.critic.heads(trunk, s.actor(obs), detach_params=True)
-            a_loss = actor_loss(q_pi)
-            self._actor_step.zero_grad()
-            a_loss.backward()
-            self._actor_step.step()
+        # Actor step (eq. 4) through the updated critic (Lillicrap's Algorithm 1 order), so the
+        # critic's trunk on s is recomputed, not reused from the critic step (~1% of an update).
+        # The trunk has no path to the actor, so it runs without autograd; the per-head part
+        # sees detached parameters: the gradient reaches the actor through the actions only.
+        with torch.no_grad():
+            trunk = s.critic.trunk(obs)
+        q_pi = s.critic.heads(trunk, s.actor(obs), detach_params=True)
+        a_loss = actor_loss(q_pi)
+        self._actor_step.zero_grad()
+        a_loss.backward()
+        self._actor_step.step()
 
         # Soft target update, one fused call over all parameters: t <- t + tau (w - t).
         with torch.no_grad():

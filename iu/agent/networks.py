@@ -11,7 +11,6 @@ layer U(-1/sqrt(f), 1/sqrt(f)) with f the fan-in of that head's own layer (weigh
 
 from __future__ import annotations
 
-import contextlib
 import math
 
 import torch
@@ -21,22 +20,6 @@ import torch.nn.functional as F
 from iu.agent import kernels
 
 FINAL_INIT = 3e-3
-
-
-@contextlib.contextmanager
-def matmul_precision(precision: str):
-    """"bfloat16": fp32 matmuls run on bf16 inputs with fp32 accumulation (oneDNN, AMX on CPUs
-    that have it); "float32": full precision. Restores the previous setting on exit."""
-    backend = getattr(getattr(torch.backends, "mkldnn", None), "matmul", None)
-    if backend is None or not hasattr(backend, "fp32_precision"):
-        yield  # this torch cannot: stay in float32
-        return
-    previous = backend.fp32_precision
-    backend.fp32_precision = "bf16" if precision == "bfloat16" else "ieee"
-    try:
-        yield
-    finally:
-        backend.fp32_precision = previous
 
 
 def _uniform(shape: tuple[int, ...], bound: float, generator: torch.Generator | None) -> nn.Parameter:
@@ -65,6 +48,10 @@ class Actor(nn.Module):
         self.b3 = _uniform((K, H), b_h, generator)
         self.w4 = _uniform((K, A, H), FINAL_INIT, generator)
         self.b4 = _uniform((K, A), FINAL_INIT, generator)
+        # The dtype of the per-head layer-3 products in `forward` (the update's largest matmuls):
+        # torch.bfloat16 runs them on bf16 copies of W3 and h2 (AMX on CPUs that have it), with
+        # the parameters, gradients and every other operation in float32 (AgentConfig.precision).
+        self.matmul_dtype: torch.dtype | None = None  # None: the parameters' own dtype
 
     def torso(self, obs: torch.Tensor) -> torch.Tensor:
         """The shared features `h2(s)`, (B, H)."""
@@ -73,7 +60,7 @@ class Actor(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Actions of every head, (B, K, A) (a permuted view of a head-major (K, A, B) tensor)."""
-        actions = _ActorHeads.apply(self.torso(obs), self.w3, self.b3, self.w4, self.b4)
+        actions = _ActorHeads.apply(self.torso(obs), self.w3, self.b3, self.w4, self.b4, self.matmul_dtype)
         return actions.permute(2, 0, 1)
 
     def forward_heads(self, obs: torch.Tensor, heads: torch.Tensor) -> torch.Tensor:
@@ -183,20 +170,32 @@ class Critic(nn.Module):
 
 class _ActorHeads(torch.autograd.Function):
     """Layers 3-4 of every head: h3_i = tanh(W3_i h2 + b3_i), mu_i = tanh(W4_i h3_i + b4_i).
-    In: h2 (B, H). Out: actions, head-major (K, A, B)."""
+    In: h2 (B, H). Out: actions, head-major (K, A, B).
+
+    With `dtype` bfloat16 (None: the parameters' dtype) the three layer-3 products (forward, dh2, dW3) take bf16 copies of
+    W3, h2 and the layer-3 gradient and return bf16, promoted to float32 at once (bias, tanh
+    and everything after stay float32). On this project's AMX CPU each product ran 2-7x faster
+    than in float32, converting W3 included (docs/performance.md)."""
 
     @staticmethod
-    def forward(ctx, h2, w3, b3, w4, b4):
+    def forward(ctx, h2, w3, b3, w4, b4, dtype):
         K, H = b3.shape
-        # One wide matmul for all heads (they all read h2): (K*H, H) x (H, B).
-        h3 = torch.addmm(b3.reshape(K * H, 1), w3.reshape(K * H, -1), h2.t()).tanh_().view(K, H, -1)
+        w3_flat = w3.reshape(K * H, -1)
+        if dtype is None or dtype == w3.dtype:
+            # One wide matmul for all heads (they all read h2): (K*H, H) x (H, B).
+            h3 = torch.addmm(b3.reshape(K * H, 1), w3_flat, h2.t()).tanh_()
+        else:
+            w3_flat, h2 = w3_flat.to(dtype), h2.to(dtype)
+            h3 = torch.add(torch.mm(w3_flat, h2.t()), b3.reshape(K * H, 1)).tanh_()  # float32
+        h3 = h3.view(K, H, -1)
         act = torch.baddbmm(b4.unsqueeze(2), w4, h3).tanh_()  # (K, A, H) x (K, H, B)
-        ctx.save_for_backward(h2, w3, w4, h3, act)
+        ctx.save_for_backward(h2, w3_flat, w4, h3, act)  # h2, W3 in the products' dtype
+        ctx.w3_shape = w3.shape
         return act
 
     @staticmethod
     def backward(ctx, g_act):
-        h2, w3, w4, h3, act = ctx.saved_tensors
+        h2, w3_flat, w4, h3, act = ctx.saved_tensors
         K, H, B = h3.shape
         need = ctx.needs_input_grad
         g_out = torch.ops.aten.tanh_backward(g_act, act)  # (K, A, B)
@@ -205,10 +204,11 @@ class _ActorHeads(torch.autograd.Function):
         g3 = torch.bmm(w4.transpose(1, 2), g_out)  # (K, H, B)
         torch.ops.aten.tanh_backward.grad_input(g3, h3, grad_input=g3)
         g3 = g3.view(K * H, B)
-        dh2 = torch.mm(g3.t(), w3.reshape(K * H, -1)) if need[0] else None
-        dw3 = torch.mm(g3, h2).view_as(w3) if need[1] else None
         db3 = g3.sum(1).view(K, H) if need[2] else None
-        return dh2, dw3, db3, dw4, db4
+        g3_mm = g3.to(w3_flat.dtype)  # no copy without a reduced dtype
+        dh2 = torch.mm(g3_mm.t(), w3_flat).to(g3.dtype) if need[0] else None
+        dw3 = torch.mm(g3_mm, h2).to(g3.dtype).view(ctx.w3_shape) if need[1] else None
+        return dh2, dw3, db3, dw4, db4, None
 
 
 def _with_ones(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -229,11 +229,6 @@ class _CriticHeads(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, z, action, u, c, v, d, additive):
-        with matmul_precision("float32"):  # Q itself stays in full precision
-            return _CriticHeads._forward(ctx, z, action, u, c, v, d, additive)
-
-    @staticmethod
-    def _forward(ctx, z, action, u, c, v, d, additive):
         ctx.additive = additive
         ctx.fused = kernels.usable(z, action, u, c, v, d, action_size=u.shape[2])
         if ctx.fused:
@@ -272,8 +267,7 @@ class _CriticHeads(torch.autograd.Function):
     def backward(ctx, gq):
         if ctx.fused:
             return _CriticHeads._backward_fused(ctx, gq)
-        with matmul_precision("float32"):
-            return _CriticHeads._backward(ctx, gq)
+        return _CriticHeads._backward(ctx, gq)
 
     @staticmethod
     def _additive_trunk_grads(ctx, g, gq, z, v, dv):
