@@ -240,3 +240,47 @@ def test_max_step_cuts_every_run_to_one_budget(sweep_dir: Path, tmp_path: Path) 
         plots.plot_sweep(sweep_dir, out, max_step=-1)
     with pytest.raises(ValueError, match="no evaluations"):
         plots.plot_run(sweep_dir / "k1-fixed-s0", out, max_step=100)
+
+
+def _write_heads_run(folder: Path, seed: int, rewards: list[list[float]]) -> None:
+    """A 6-task run whose evaluations at steps 0, 200, ... have the given head rewards."""
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps({
+        "experiment": "fig3-left", "tasks": 6, "seed": seed, "steps": 200 * (len(rewards) - 1),
+        "out": str(folder), "schedule": "fixed", "task_names": TASKS[6], "intentional_index": 0}))
+    (folder / "metrics.jsonl").write_text("".join(json.dumps({
+        "step": 200 * i, "wall_s": 1.0, "train_reward": 0.0, "test_reward": r,
+        "test_success": [0.0] * 6, "test_episodes": [10] * 6}) + "\n" for i, r in enumerate(rewards)))
+
+
+def test_improved_heads_average_the_last_evaluations(tmp_path: Path) -> None:
+    # head 0 rises by 0.3; head 1 by only 0.05; head 2 has one lucky evaluation (0.25 once:
+    # 0.083 over the last three); head 3 rose and fell back; head 4 rose early and stayed;
+    # head 5 is 0.15 above its start in all three last evaluations.
+    rewards = [[0.0, 0.5, 0.0, 0.0, 0.2, 0.1],
+               [0.1, 0.5, 0.0, 0.25, 0.9, 0.25],
+               [0.2, 0.55, 0.0, 0.25, 0.9, 0.25],
+               [0.3, 0.55, 0.0, 0.0, 0.9, 0.25],
+               [0.3, 0.55, 0.25, 0.0, 0.9, 0.25]]
+    _write_heads_run(tmp_path / "sweep" / "k6-fixed-s0", 0, rewards)
+    run = plots.load_run_data(tmp_path / "sweep" / "k6-fixed-s0")
+    assert plots.improved_heads(run, 800).tolist() == [True, False, False, False, True, True]
+    # up to step 400 the last evaluations are those at 200 and 400: head 3 counts there, and
+    # head 0 (0.15 above its start)
+    assert plots.improved_heads(run, 400).tolist() == [True, False, False, True, True, True]
+    assert not plots.improved_heads(run, 0).any()  # the initial evaluation alone
+
+
+def test_heads_table_in_summary(tmp_path: Path) -> None:
+    root = tmp_path / "sweep"
+    base = [0.0] * 6
+    _write_heads_run(root / "k6-fixed-s0", 0, [base, [0.5, 0.5, 0.5, 0.0, 0.0, 0.0]])
+    _write_heads_run(root / "k6-fixed-s1", 1, [base, [0.5, 0.0, 0.5, 0.5, 0.0, 0.0]])
+    plots.plot_sweep(root)
+    rows = _rows(root / "plots" / "heads.csv")
+    assert [(r["seed"], r["improved"], r["heads"], r["step"]) for r in rows] == [("0", "3", "6", "200"), ("1", "3", "6", "200")]
+    assert rows[0]["improved_heads"] == "near(red, blue); far(red, blue); near(red, fist)"
+    assert rows[1]["not_improved_heads"] == "far(red, blue); near(blue, fist); far(blue, fist)"
+    md = (root / "plots" / "summary.md").read_text()
+    # in every seed: near(red, blue), near(red, fist); in none: near(blue, fist), far(blue, fist)
+    assert "| fixed | IU, 6 tasks | 200 | 3, 3 of 6 | 2 | near(blue, fist); far(blue, fist) |" in md

@@ -9,6 +9,8 @@
   task count that every schedule has;
 - `heads-<run>`: every head's test reward of one run (figure 4), the intentional head in red,
   with its first evaluation dotted (the "initial level" each head should improve on);
+- `heads.csv` and a table in `summary.md`: which heads of every run improved on their initial
+  level at the summary's step (the paper's figure-4 claim; `improved_heads` says how);
 - `summary.csv` and `summary.md`: per schedule and task count, the intentional task's final
   test reward (mean, min, max over seeds), its success, the seeds and the steps reached, and
   every head's mean test reward; where the groups end at different steps, also
@@ -45,7 +47,11 @@ FORMATS = ("png", "pdf")
 SUMMARY_FIELDS = ["experiment", "schedule", "tasks", "label", "seeds", "step", "max_step",
                   "reward_mean", "reward_min", "reward_max", "success_mean", "success_min",
                   "success_max", "initial_reward_mean", "all_heads_mean", "all_heads_initial_mean"]
+HEADS_FIELDS = ["experiment", "schedule", "tasks", "seed", "step", "heads", "improved",
+                "improved_heads", "not_improved_heads"]
 INTENTIONAL_COLOUR = "tab:red"
+IMPROVED_MARGIN = 0.1
+IMPROVED_WINDOW = 3
 
 
 @dataclass
@@ -396,9 +402,60 @@ def summarise(runs: list[RunData], at_step: int | None = None) -> list[dict]:
     return table
 
 
-def _csv(table: list[dict], path: Path) -> Path:
+def improved_heads(run: RunData, step: int, window: int = IMPROVED_WINDOW,
+                   margin: float = IMPROVED_MARGIN) -> np.ndarray:
+    """(K,) bool: head i's test reward, averaged over the last `window` evaluations up to
+    `step` (its first evaluation, the initial level, left out), exceeds the initial level by
+    more than `margin`. The average keeps one lucky evaluation (10 test episodes a head) from
+    counting; with the first evaluation only, no head has improved."""
+    later = (run.step <= step) & (run.step > run.step[0])
+    if not later.any():
+        return np.zeros(run.reward.shape[1], dtype=bool)
+    recent = run.reward[later][-window:].mean(axis=0)
+    return recent > run.reward[0] + margin
+
+
+def heads_table(runs: list[RunData], summary: list[dict]) -> list[dict]:
+    """One row per run: its improved heads at its group's step in `summary` (`summarise`)."""
+    steps = {(row["schedule"], row["tasks"]): row["step"] for row in summary}
+    rows = []
+    for (schedule, tasks), group in _group(runs).items():
+        if (schedule, tasks) not in steps:
+            continue
+        for run in group:
+            better = improved_heads(run, steps[schedule, tasks])
+            rows.append({
+                "experiment": run.experiment, "schedule": schedule, "tasks": tasks, "seed": run.seed,
+                "step": steps[schedule, tasks], "heads": len(better), "improved": int(better.sum()),
+                "improved_heads": "; ".join(n for n, b in zip(run.task_names, better) if b),
+                "not_improved_heads": "; ".join(n for n, b in zip(run.task_names, better) if not b),
+            })
+    return rows
+
+
+def _heads_md(rows: list[dict]) -> list[str]:
+    lines = [f"Heads that improved on their initial level (figure 4): the mean of a head's test "
+             f"reward over its last {IMPROVED_WINDOW} evaluations up to the step above exceeds "
+             f"its first evaluation by more than {IMPROVED_MARGIN}.", "",
+             "| schedule | tasks | step | improved, per seed | in every seed | in no seed |",
+             "|---|---|---:|---|---:|---|"]
+    groups: dict[tuple[str, int], list[dict]] = {}
+    for row in rows:
+        groups.setdefault((row["schedule"], row["tasks"]), []).append(row)
+    for (schedule, tasks), group in groups.items():
+        sets = [set(filter(None, r["improved_heads"].split("; "))) for r in group]
+        every = set.intersection(*sets)
+        # in task order: a head no seed improved is among the first seed's not-improved heads
+        never = [n for n in group[0]["not_improved_heads"].split("; ") if n and not any(n in s for s in sets)]
+        per_seed = ", ".join(str(r["improved"]) for r in group)
+        lines.append(f"| {schedule} | {curve_label(tasks)} | {group[0]['step']} | {per_seed} of "
+                     f"{group[0]['heads']} | {len(every)} | {'; '.join(never) or '-'} |")
+    return lines
+
+
+def _csv(table: list[dict], path: Path, fields: list[str] = SUMMARY_FIELDS) -> Path:
     buf = io.StringIO()
-    writer = csv.DictWriter(buf, fieldnames=SUMMARY_FIELDS, lineterminator="\n")
+    writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     writer.writeheader()
     for row in table:
         writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in row.items()})
@@ -422,9 +479,10 @@ def _md_rows(table: list[dict]) -> list[str]:
 
 
 def write_summary(table: list[dict], out_dir: Path, title: str,
-                  common: list[dict] | None = None) -> list[Path]:
+                  common: list[dict] | None = None, heads: list[dict] | None = None) -> list[Path]:
     """summary.csv and summary.md from `summarise(runs)`; with `common` (`summarise(runs,
-    at_step=common_step(runs))`) also summary-common.csv and a second table in summary.md."""
+    at_step=common_step(runs))`) also summary-common.csv and a second table in summary.md;
+    with `heads` (`heads_table`) also heads.csv and its table in summary.md."""
     written = [_csv(table, out_dir / "summary.csv")]
     lines = [f"# {title}", "",
              "Intentional task's test reward (mean per step) at the common final step (the last "
@@ -436,6 +494,9 @@ def write_summary(table: list[dict], out_dir: Path, title: str,
         written.append(_csv(common, out_dir / "summary-common.csv"))
         lines += ["", f"Every group at step {common[0]['step']}, the last evaluation that every run "
                   "of this folder has reached (equal budgets):", "", *_md_rows(common)]
+    if heads:
+        written.append(_csv(heads, out_dir / "heads.csv", HEADS_FIELDS))
+        lines += ["", *_heads_md(heads)]
     md_path = out_dir / "summary.md"
     atomic_write_bytes(md_path, ("\n".join(lines) + "\n").encode())
     return [*written, md_path]
@@ -490,7 +551,7 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None,
     # The second table only where the groups' final steps differ (else it repeats the first).
     common = summarise(runs, at_step=step) if step is not None and any(
         row["step"] != step for row in table) else None
-    written += write_summary(table, out, title, common)
+    written += write_summary(table, out, title, common, heads_table(runs, table))
     return written
 
 
