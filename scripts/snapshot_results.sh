@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Copy a sweep's small files (config.json, metrics.jsonl, sweep.json; no checkpoints) into
-# results/<name>/ and redraw its figures there: what docs/results.md reports and git keeps.
+# results/<name>/, redraw its figures there, and tabulate from the checkpoints' replay how often
+# each task was rewarded (replay-rewards.md): what docs/results.md reports and git keeps.
 # Extra run folders (from another sweep) are copied in beside the sweep's own runs, e.g. the
 # fixed-schedule 43-task run of fig5-left into the schedule comparison.
 #   scripts/snapshot_results.sh sweeps/fig3-left
@@ -17,4 +18,7 @@ for run in "$sweep"/*/ "$@"; do
   mkdir -p "$dest/$(basename "$run")"
   cp "$run/config.json" "$run/metrics.jsonl" "$dest/$(basename "$run")/"
 done
-"$(dirname "$0")/../.venv/bin/iu" plot "$dest" --out "$dest/plots"
+root="$(dirname "$0")/.."
+"$root/.venv/bin/iu" plot "$dest" --out "$dest/plots"
+"$root/.venv/bin/python" "$root/scripts/replay_rewards.py" "$sweep"/*/ "$@" --all-tasks \
+  --out "$dest/replay-rewards.md" > /dev/null || echo "no replay-rewards.md: no checkpoint with a replay"
