@@ -88,12 +88,13 @@ def test_summary_equals_metrics(sweep_dir: Path) -> None:
     for (schedule, tasks), row in table.items():
         # the common final step: 400 for k6-fixed (seed 2 stopped there), else 600
         step = 400 if (schedule, tasks) == ("fixed", 6) else 600
-        finals, successes, all_heads, initial = [], [], [], []
+        finals, successes, all_heads, initial, recent = [], [], [], [], []
         for seed in range(3):
             lines = (sweep_dir / f"k{tasks}-{schedule}-s{seed}" / "metrics.jsonl").read_text().splitlines()
             rows = [json.loads(line) for line in lines if line.endswith("}")]
             (at,) = [r for r in rows if r["step"] == step]
             finals.append(at["test_reward"][0])
+            recent.append(np.mean([r["test_reward"][0] for r in rows if step - 400 <= r["step"] <= step]))
             successes.append(at["test_success"][0])
             all_heads.append(np.mean(at["test_reward"]))
             initial.append(np.mean(rows[0]["test_reward"]))
@@ -106,6 +107,9 @@ def test_summary_equals_metrics(sweep_dir: Path) -> None:
         assert float(row["success_mean"]) == pytest.approx(np.mean(successes), abs=1e-12)
         assert float(row["all_heads_mean"]) == pytest.approx(np.mean(all_heads), abs=1e-12)
         assert float(row["all_heads_initial_mean"]) == pytest.approx(np.mean(initial), abs=1e-12)
+        # the last 3 evaluations (every 200 steps) up to the step
+        assert float(row["recent_mean"]) == pytest.approx(np.mean(recent), abs=1e-12)
+        assert float(row["recent_min"]) == pytest.approx(min(recent), abs=1e-12)
         assert row["label"] == ("DDPG (1 task)" if tasks == 1 else "IU, 6 tasks")
     md = (sweep_dir / "plots" / "summary.md").read_text()
     assert "| fixed | IU, 6 tasks | 3 | 400 (max 600) |" in md

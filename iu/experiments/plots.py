@@ -46,7 +46,8 @@ CONFIG_NAME = "config.json"
 FORMATS = ("png", "pdf")
 SUMMARY_FIELDS = ["experiment", "schedule", "tasks", "label", "seeds", "step", "max_step",
                   "reward_mean", "reward_min", "reward_max", "success_mean", "success_min",
-                  "success_max", "initial_reward_mean", "all_heads_mean", "all_heads_initial_mean"]
+                  "success_max", "initial_reward_mean", "all_heads_mean", "all_heads_initial_mean",
+                  "recent_mean", "recent_min", "recent_max"]
 HEADS_FIELDS = ["experiment", "schedule", "tasks", "seed", "step", "heads", "improved",
                 "improved_heads", "not_improved_heads"]
 INTENTIONAL_COLOUR = "tab:red"
@@ -373,10 +374,11 @@ def summarise(runs: list[RunData], at_step: int | None = None) -> list[dict]:
             if not all(at_step in r.step for r in group):
                 continue
             step = at_step
-        finals, successes, all_heads = [], [], []
+        finals, successes, all_heads, recent = [], [], [], []
         for run in group:
             idx = run.step.tolist().index(step) if step is not None else run.step.size - 1
             finals.append(run.reward[idx, run.intentional])
+            recent.append(np.mean(run.reward[max(idx + 1 - IMPROVED_WINDOW, 0):idx + 1, run.intentional]))
             successes.append(run.success[idx, run.intentional])
             all_heads.append(np.mean(run.reward[idx]))
         table.append({
@@ -398,6 +400,11 @@ def summarise(runs: list[RunData], at_step: int | None = None) -> list[dict]:
             # task stream the run has learned (the schedules differ in this, too)
             "all_heads_mean": float(np.mean(all_heads)),
             "all_heads_initial_mean": float(np.mean([np.mean(r.reward[0]) for r in group])),
+            # each seed's mean over its last evaluations up to the step (one evaluation is 50
+            # test episodes of one policy snapshot; the policy still moves between them)
+            "recent_mean": float(np.mean(recent)),
+            "recent_min": float(np.min(recent)),
+            "recent_max": float(np.max(recent)),
         })
     return table
 
@@ -465,14 +472,15 @@ def _csv(table: list[dict], path: Path, fields: list[str] = SUMMARY_FIELDS) -> P
 
 def _md_rows(table: list[dict]) -> list[str]:
     lines = ["| schedule | tasks | seeds | step | test reward mean | min | max | success | initial "
-             "| all heads | all heads initial |",
-             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             f"| last {IMPROVED_WINDOW} evaluations: mean (min-max) | all heads | all heads initial |",
+             "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for row in table:
         step = f"{row['step']}" + (f" (max {row['max_step']})" if row["max_step"] != row["step"] else "")
         lines.append(
             f"| {row['schedule']} | {row['label']} | {row['seeds']} | {step} | "
             f"{row['reward_mean']:.3f} | {row['reward_min']:.3f} | {row['reward_max']:.3f} | "
             f"{row['success_mean']:.2f} | {row['initial_reward_mean']:.3f} | "
+            f"{row['recent_mean']:.3f} ({row['recent_min']:.3f}-{row['recent_max']:.3f}) | "
             f"{row['all_heads_mean']:.3f} | {row['all_heads_initial_mean']:.3f} |"
         )
     return lines
@@ -487,6 +495,8 @@ def write_summary(table: list[dict], out_dir: Path, title: str,
     lines = [f"# {title}", "",
              "Intentional task's test reward (mean per step) at the common final step (the last "
              "evaluation every seed has reached), over seeds; success at the episode's last step. "
+             f"Last {IMPROVED_WINDOW} evaluations: each seed's mean over its last {IMPROVED_WINDOW} evaluations up to that "
+             "step, then over seeds. "
              "All heads: every head's test reward at that step, averaged over heads and seeds "
              "(initial: at step 0).",
              "", *_md_rows(table)]
