@@ -61,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as exc:
             print(f"skipped: {exc}", file=sys.stderr)
             continue
+        if not len(rewards):  # a checkpoint from before the first step
+            print(f"skipped: {run} has an empty replay", file=sys.stderr)
+            continue
         found += 1
         heads = range(len(names)) if args.all_tasks else [int(config["intentional_index"])]
         for i in heads:

@@ -52,5 +52,9 @@ def test_replay_rewards_counts_in_collection_order(tmp_path: Path, capsys) -> No
 def test_replay_rewards_without_runs(tmp_path: Path, capsys) -> None:
     assert _main([str(tmp_path)]) == 1
     assert "no run folder with a checkpoint" in capsys.readouterr().err
+    empty = _run_with_replay(tmp_path / "k2-fixed-s1", np.zeros((0, 2), np.float32), capacity=8)
+    assert _main([str(empty)]) == 1  # a step-0 checkpoint: skipped, said so, no NaN row
+    err = capsys.readouterr().err
+    assert "empty replay" in err and "no run folder with a checkpoint" in err
     with pytest.raises(SystemExit):
         _main([str(tmp_path), "--window", "0"])
