@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
                                for s in range(0, len(hit), args.window))
             lines.append(f"| {run.name} | {names[i]} | {len(hit)} | {100 * hit.mean():.2f} | {windows} |")
     if not found:
-        print("no run folder with a checkpoint among the arguments", file=sys.stderr)
+        print("no run folder with a checkpoint holding a non-empty replay among the arguments", file=sys.stderr)
         return 1
     text = "\n".join(lines) + "\n"
     print(text, end="")
