@@ -15,29 +15,24 @@ one row per task. Reads checkpoints only; writes nothing but `--out`.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
+from iu.agent.replay import ReplayBuffer
+from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint, read_json
 from iu.experiments.files import atomic_write_bytes
+from iu.experiments.plots import CONFIG_NAME
 
 
 def replay_rewards(run_dir: Path) -> tuple[dict, list[str], np.ndarray]:
     """(config, task names, rewards (N, K) in collection order) of a run's checkpoint."""
-    config = json.loads((run_dir / "config.json").read_text())
-    ckpt = load_checkpoint(run_dir / CHECKPOINT_NAME)
-    replay = ckpt.get("replay")
+    config = read_json(run_dir / CONFIG_NAME)
+    replay = load_checkpoint(run_dir / CHECKPOINT_NAME).get("replay")
     if replay is None:
         raise ValueError(f"{run_dir / CHECKPOINT_NAME} holds no replay (trained with save_replay off)")
-    obs_dim, action_dim, k = (int(x) for x in replay["dims"])
-    data = replay["data"].numpy()
-    rewards = data[:, obs_dim + action_dim:obs_dim + action_dim + k]
-    if len(rewards) == int(replay["capacity"]):  # a full ring: oldest first
-        rewards = np.roll(rewards, -int(replay["pos"]), axis=0)
-    return config, list(config["task_names"]), rewards
+    return config, list(config["task_names"]), ReplayBuffer.stored_rewards(replay)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -54,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
              "| run | task | transitions | rewarded | per window |", "|---|---|---:|---:|---|"]
     found = 0
     for run in args.runs:
-        if not (run / CHECKPOINT_NAME).is_file() or not (run / "config.json").is_file():
+        if not (run / CHECKPOINT_NAME).is_file() or not (run / CONFIG_NAME).is_file():
             continue
         try:
             config, names, rewards = replay_rewards(run)

@@ -172,9 +172,9 @@ class _ActorHeads(torch.autograd.Function):
     """Layers 3-4 of every head: h3_i = tanh(W3_i h2 + b3_i), mu_i = tanh(W4_i h3_i + b4_i).
     In: h2 (B, H). Out: actions, head-major (K, A, B).
 
-    With `dtype` bfloat16 (None: the parameters' dtype) the three layer-3 products (forward, dh2, dW3) take bf16 copies of
-    W3, h2 and the layer-3 gradient and return bf16, promoted to float32 at once (bias, tanh
-    and everything after stay float32). On this project's AMX CPU each product ran 2-7x faster
+    With `dtype` bfloat16 (None: the parameters' dtype) the three layer-3 products (forward,
+    dh2, dW3) take bf16 copies of W3, h2 and the layer-3 gradient and return bf16, promoted to
+    float32 at once (bias, tanh and everything after stay float32). On this project's AMX CPU each product ran 2-7x faster
     than in float32, converting W3 included (docs/performance.md)."""
 
     @staticmethod

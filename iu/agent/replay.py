@@ -109,6 +109,18 @@ class ReplayBuffer:
             "rng": self._rng.bit_generator.state,
         }
 
+    @staticmethod
+    def stored_rewards(state: dict[str, Any]) -> np.ndarray:
+        """The rewards (N, K) of a `state_dict()`'s transitions, oldest first (a full ring's
+        storage order starts at its write position)."""
+        obs_dim, action_dim, k = (int(x) for x in state["dims"])
+        data = state["data"]
+        data = data.numpy() if isinstance(data, torch.Tensor) else np.asarray(data, dtype=np.float32)
+        rewards = data[:, obs_dim + action_dim:obs_dim + action_dim + k]  # the column layout of __init__
+        if len(rewards) == int(state["capacity"]):
+            rewards = np.roll(rewards, -int(state["pos"]), axis=0)
+        return rewards
+
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore `state_dict()`'s contents; a buffer of other sizes raises ValueError."""
         dims = tuple(int(x) for x in state["dims"])
