@@ -376,8 +376,6 @@ def test_adam_step_equals_torch_adam():
             ob.load_state_dict(copy.deepcopy(ob.state_dict()))
             stepper.reset()
         grads = [torch.randn(p.shape, generator=g) for p in pa]
-        stepper.zero_grad()
-        assert all(q.grad is None for q in pb)
         for p, q, gr in zip(pa, pb, grads):
             p.grad, q.grad = gr.clone(), gr.clone()
         oa.step()

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from iu.agent.config import AgentConfig
-from iu.agent.losses import actor_loss, critic_loss
+from iu.agent.losses import actor_loss_and_grad, critic_loss_and_grad
 from iu.agent.networks import Actor, Critic
 from iu.agent.replay import Batch
 
@@ -65,7 +65,7 @@ def _adam(params, lr: float, **kw) -> torch.optim.Adam:
 
 
 class AdamStepper:
-    """`opt.zero_grad()` and `opt.step()` for a fused Adam with less Python per update.
+    """`opt.step()` for a fused Adam with less Python per update.
 
     The step is the one fused kernel call per parameter group that `Adam.step` makes, on the
     optimiser's own state tensors (so its state_dict and checkpoints are unchanged; the tests
@@ -74,17 +74,16 @@ class AdamStepper:
     non-fused Adam, amsgrad and the like) it calls `opt.step()`. Call `reset()` after
     `opt.load_state_dict`, which replaces the state tensors."""
 
-    def __init__(self, opt: torch.optim.Adam):
+    def __init__(self, opt: torch.optim.Adam, module: torch.nn.Module | None = None):
         self.opt = opt
         self.params = [p for g in opt.param_groups for p in g["params"]]
+        # The parameters' names in `module`, for `step(grads)` with gradients by name.
+        names = {id(p): n for n, p in module.named_parameters()} if module is not None else {}
+        self.names = [names.get(id(p)) for p in self.params]
         self._plan: list | bool | None = None  # None: not built yet; False: use opt.step()
 
     def reset(self) -> None:
         self._plan = None
-
-    def zero_grad(self) -> None:
-        for p in self.params:
-            p.grad = None
 
     def _make_plan(self) -> list | bool:
         opt = self.opt
@@ -101,7 +100,12 @@ class AdamStepper:
                          [s["exp_avg_sq"] for s in states], [s["step"] for s in states]))
         return plan
 
-    def step(self) -> None:
+    def step(self, grads: dict[str, torch.Tensor] | None = None) -> None:
+        """One Adam step from the parameters' `.grad`, or first set them from `grads` (by name
+        in the module given to the constructor)."""
+        if grads is not None:
+            for p, name in zip(self.params, self.names):
+                p.grad = grads[name]
         if self._plan is None and all(p in self.opt.state for p in self.params):
             self._plan = self._make_plan()
         if not self._plan or any(p.grad is None for p in self.params):
@@ -151,7 +155,8 @@ class Learner:
             actor_opt=_adam(actor.parameters(), config.actor_lr),
             critic_opt=_adam(critic_groups, config.critic_lr),
         )
-        self._actor_step, self._critic_step = AdamStepper(self.state.actor_opt), AdamStepper(self.state.critic_opt)
+        self._actor_step = AdamStepper(self.state.actor_opt, actor)
+        self._critic_step = AdamStepper(self.state.critic_opt, critic)
         # Flat, matched parameter lists for the one-call soft update.
         self._targets = [*target_actor.parameters(), *target_critic.parameters()]
         self._onlines = [*actor.parameters(), *critic.parameters()]
@@ -160,45 +165,41 @@ class Learner:
 
     # ------------------------------------------------------------------ updates
 
+    @torch.no_grad()
     def update(self, batch: Batch, *, as_tensors: bool = False) -> dict[str, Any]:
         """One update from `batch`; returns `critic_loss`, `actor_loss` and `q_mean` (the
         replayed-action Q averaged over batch and heads) as floats.
 
-        With `as_tensors=True` the metrics stay 0-d tensors, so no device sync is forced (this
-        matters on a GPU; on the CPU `.item()` costs about a microsecond); call `.item()` when
-        logging.
+        The gradients come from the networks' hand-written backward passes (`forward_train` /
+        `backward`), not from autograd: at K = 1 autograd's bookkeeping cost more than the
+        arithmetic (docs/performance.md); the tests hold the result equal to the autograd
+        reference. With `as_tensors=True` the metrics stay 0-d tensors, so no device sync is
+        forced (this matters on a GPU; on the CPU `.item()` costs about a microsecond); call
+        `.item()` when logging.
         """
         s, cfg = self.state, self.config
         obs, action, rewards, next_obs, terminal = batch
-        with torch.no_grad():
-            # Target Q'_i(s', mu'_i(s')) of every head at its own target action (eq. 2).
-            next_q = s.target_critic(next_obs, s.target_actor(next_obs))
+        # Target Q'_i(s', mu'_i(s')) of every head at its own target action (eq. 2).
+        next_q = s.target_critic(next_obs, s.target_actor(next_obs))
 
         # Critic step (eq. 2-3): every head at the same replayed action a_j.
-        q = s.critic(obs, action)
-        c_loss = critic_loss(q, rewards, next_q, 1.0 - terminal, cfg.gamma)
-        self._critic_step.zero_grad()
-        c_loss.backward()
-        self._critic_step.step()
+        q, saved = s.critic.forward_train(obs, action)
+        c_loss, g_q = critic_loss_and_grad(q, rewards, next_q, 1.0 - terminal, cfg.gamma)
+        self._critic_step.step(s.critic.backward(saved, g_q))
 
-        # Actor step (eq. 4) through the updated critic (Lillicrap's Algorithm 1 order), so the
-        # critic's trunk on s is recomputed, not reused from the critic step (~1% of an update).
-        # The trunk has no path to the actor, so it runs without autograd; the per-head part
-        # sees detached parameters: the gradient reaches the actor through the actions only.
-        with torch.no_grad():
-            trunk = s.critic.trunk(obs)
-        q_pi = s.critic.heads(trunk, s.actor(obs), detach_params=True)
-        a_loss = actor_loss(q_pi)
-        self._actor_step.zero_grad()
-        a_loss.backward()
-        self._actor_step.step()
+        # Actor step (eq. 4) through the updated critic (Lillicrap's Algorithm 1 order): every
+        # head's critic at that head's own action; the gradient reaches the actor through the
+        # actions only (the critic's parameters are held fixed).
+        actions, actor_saved = s.actor.forward_train(obs)
+        q_pi, saved = s.critic.forward_train(obs, actions)
+        a_loss, g_q_pi = actor_loss_and_grad(q_pi)
+        self._actor_step.step(s.actor.backward(actor_saved, s.critic.action_backward(saved, g_q_pi)))
 
         # Soft target update, one fused call over all parameters: t <- t + tau (w - t).
-        with torch.no_grad():
-            torch._foreach_lerp_(self._targets, self._onlines, cfg.tau)
+        torch._foreach_lerp_(self._targets, self._onlines, cfg.tau)
         s.num_updates += 1
 
-        metrics = {"critic_loss": c_loss.detach(), "actor_loss": a_loss.detach(), "q_mean": q.detach().mean()}
+        metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": q.mean()}
         if as_tensors:
             return metrics
         return {k: v.item() for k, v in metrics.items()}

@@ -63,6 +63,24 @@ class Actor(nn.Module):
         actions = _ActorHeads.apply(self.torso(obs), self.w3, self.b3, self.w4, self.b4, self.matmul_dtype)
         return actions.permute(2, 0, 1)
 
+    def forward_train(self, obs: torch.Tensor) -> tuple[torch.Tensor, tuple]:
+        """`forward` without autograd, for `backward`: the actions (B, K, A) and what
+        `backward` reads. Call under `torch.no_grad()`."""
+        h1 = torch.addmm(self.b1, obs, self.w1.t()).tanh_()
+        h2 = torch.addmm(self.b2, h1, self.w2.t()).tanh_()
+        act, heads = actor_heads_forward(h2, self.w3, self.b3, self.w4, self.b4, self.matmul_dtype)
+        return act.permute(2, 0, 1), (obs, h1, h2, heads)
+
+    def backward(self, saved: tuple, g_actions: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Gradients of `sum(g_actions * actions)` wrt every parameter, by name (the hand-written
+        backward pass of `forward_train`; g_actions (B, K, A))."""
+        obs, h1, h2, heads = saved
+        dh2, dw3, db3, dw4, db4 = actor_heads_backward(heads, g_actions.permute(1, 2, 0))
+        g2 = torch.ops.aten.tanh_backward(dh2, h2)
+        g1 = torch.ops.aten.tanh_backward(torch.mm(g2, self.w2), h1)
+        return {"w1": torch.mm(g1.t(), obs), "b1": g1.sum(0), "w2": torch.mm(g2.t(), h1), "b2": g2.sum(0),
+                "w3": dw3, "b3": db3, "w4": dw4, "b4": db4}
+
     def forward_heads(self, obs: torch.Tensor, heads: torch.Tensor) -> torch.Tensor:
         """The action of head `heads[n]` for row n, (N, A) (acting and evaluation).
 
@@ -142,19 +160,44 @@ class Critic(nn.Module):
             return F.linear(h1, self.w2)
         return torch.tanh(F.linear(h1, self.w2, self.b2))
 
-    def heads(self, trunk: torch.Tensor, action: torch.Tensor, *, detach_params: bool = False) -> torch.Tensor:
+    def heads(self, trunk: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q of every head, (B, K), from `trunk(s)` and the action: (B, A), one action for all
-        heads (the replayed action), or (B, K, A), one action per head. `detach_params` cuts
-        the gradient to this layer's parameters (the actor loss differentiates wrt the action
-        only)."""
-        params = (self.u, self.c, self.v, self.d)
-        if detach_params:
-            params = tuple(p.detach() for p in params)
-        return _CriticHeads.apply(trunk, action, *params, self.form == "additive")
+        heads (the replayed action), or (B, K, A), one action per head."""
+        return _CriticHeads.apply(trunk, action, self.u, self.c, self.v, self.d, self.form == "additive")
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q of every head, (B, K); `action` is (B, A) or (B, K, A)."""
         return self.heads(self.trunk(obs), action)
+
+    def forward_train(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, tuple]:
+        """`forward` without autograd, for `backward`: Q (B, K) and what `backward` reads.
+        Call under `torch.no_grad()`."""
+        h1 = torch.addmm(self.b1, obs, self.w1.t()).tanh_()
+        if self.form == "preactivation":
+            z = torch.mm(h1, self.w2.t())
+        else:
+            z = torch.addmm(self.b2, h1, self.w2.t()).tanh_()
+        q, heads = critic_heads_forward(z, action, self.u, self.c, self.v, self.d, self.form == "additive")
+        return q, (obs, h1, z, heads)
+
+    def backward(self, saved: tuple, gq: torch.Tensor) -> dict[str, torch.Tensor]:
+        """Gradients of `sum(gq * Q)` wrt every parameter, by name (the hand-written backward
+        pass of `forward_train`; gq (B, K))."""
+        obs, h1, z, heads = saved
+        dz, _, du, dc, dv, dd = critic_heads_backward(heads, gq, (True, False, True, True, True, True))
+        grads = {"u": du, "c": dc, "v": dv, "d": dd}
+        if self.form == "additive":
+            dz = torch.ops.aten.tanh_backward(dz, z)
+            grads["b2"] = dz.sum(0)
+        grads["w2"] = torch.mm(dz.t(), h1)
+        g1 = torch.ops.aten.tanh_backward(torch.mm(dz, self.w2), h1)
+        grads["w1"], grads["b1"] = torch.mm(g1.t(), obs), g1.sum(0)
+        return grads
+
+    def action_backward(self, saved: tuple, gq: torch.Tensor) -> torch.Tensor:
+        """The gradient of `sum(gq * Q)` wrt the action of `forward_train` (its shape), the
+        parameters held fixed (the actor loss, eq. 4)."""
+        return critic_heads_backward(saved[3], gq, (False, True, False, False, False, False))[1]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -168,47 +211,57 @@ class Critic(nn.Module):
 # orientations were chosen by measurement: MKL's speed differs by 2-3x between them).
 
 
-class _ActorHeads(torch.autograd.Function):
+def actor_heads_forward(h2, w3, b3, w4, b4, dtype=None):
     """Layers 3-4 of every head: h3_i = tanh(W3_i h2 + b3_i), mu_i = tanh(W4_i h3_i + b4_i).
-    In: h2 (B, H). Out: actions, head-major (K, A, B).
+    In: h2 (B, H). Out: the actions, head-major (K, A, B), and what the backward pass reads.
 
     With `dtype` bfloat16 (None: the parameters' dtype) the three layer-3 products (forward,
     dh2, dW3) take bf16 copies of W3, h2 and the layer-3 gradient and return bf16, promoted to
-    float32 at once (bias, tanh and everything after stay float32). On this project's AMX CPU each product ran 2-7x faster
-    than in float32, converting W3 included (docs/performance.md)."""
+    float32 at once (bias, tanh and everything after stay float32). On this project's AMX CPU
+    each product ran 2-7x faster than in float32, converting W3 included (docs/performance.md)."""
+    K, H = b3.shape
+    w3_flat = w3.reshape(K * H, -1)
+    if dtype is None or dtype == w3.dtype:
+        # One wide matmul for all heads (they all read h2): (K*H, H) x (H, B).
+        h3 = torch.addmm(b3.reshape(K * H, 1), w3_flat, h2.t()).tanh_()
+    else:
+        w3_flat, h2 = w3_flat.to(dtype), h2.to(dtype)
+        h3 = torch.add(torch.mm(w3_flat, h2.t()), b3.reshape(K * H, 1)).tanh_()  # float32
+    h3 = h3.view(K, H, -1)
+    act = torch.baddbmm(b4.unsqueeze(2), w4, h3).tanh_()  # (K, A, H) x (K, H, B)
+    return act, (h2, w3_flat, w4, h3, act)  # h2, W3 in the products' dtype
+
+
+def actor_heads_backward(saved, g_act, need=(True,) * 5):
+    """Gradients (dh2, dW3, db3, dW4, db4) of `sum(g_act * actions)` (g_act (K, A, B)), None
+    where `need` (one flag per input of `actor_heads_forward`) is False."""
+    h2, w3_flat, w4, h3, act = saved
+    K, H, B = h3.shape
+    g_out = torch.ops.aten.tanh_backward(g_act, act)  # (K, A, B)
+    dw4 = torch.bmm(g_out, h3.transpose(1, 2)) if need[3] else None
+    db4 = g_out.sum(2) if need[4] else None
+    g3 = torch.bmm(w4.transpose(1, 2), g_out)  # (K, H, B)
+    torch.ops.aten.tanh_backward.grad_input(g3, h3, grad_input=g3)
+    g3 = g3.view(K * H, B)
+    db3 = g3.sum(1).view(K, H) if need[2] else None
+    g3_mm = g3.to(w3_flat.dtype)  # no copy without a reduced dtype
+    dh2 = torch.mm(g3_mm.t(), w3_flat).to(g3.dtype) if need[0] else None
+    dw3 = torch.mm(g3_mm, h2).to(g3.dtype).view(K, H, -1) if need[1] else None
+    return dh2, dw3, db3, dw4, db4
+
+
+class _ActorHeads(torch.autograd.Function):
+    """`actor_heads_forward` for autograd: in (h2, w3, b3, w4, b4, dtype), out (K, A, B)."""
 
     @staticmethod
     def forward(ctx, h2, w3, b3, w4, b4, dtype):
-        K, H = b3.shape
-        w3_flat = w3.reshape(K * H, -1)
-        if dtype is None or dtype == w3.dtype:
-            # One wide matmul for all heads (they all read h2): (K*H, H) x (H, B).
-            h3 = torch.addmm(b3.reshape(K * H, 1), w3_flat, h2.t()).tanh_()
-        else:
-            w3_flat, h2 = w3_flat.to(dtype), h2.to(dtype)
-            h3 = torch.add(torch.mm(w3_flat, h2.t()), b3.reshape(K * H, 1)).tanh_()  # float32
-        h3 = h3.view(K, H, -1)
-        act = torch.baddbmm(b4.unsqueeze(2), w4, h3).tanh_()  # (K, A, H) x (K, H, B)
-        ctx.save_for_backward(h2, w3_flat, w4, h3, act)  # h2, W3 in the products' dtype
-        ctx.w3_shape = w3.shape
+        act, saved = actor_heads_forward(h2, w3, b3, w4, b4, dtype)
+        ctx.save_for_backward(*saved)
         return act
 
     @staticmethod
     def backward(ctx, g_act):
-        h2, w3_flat, w4, h3, act = ctx.saved_tensors
-        K, H, B = h3.shape
-        need = ctx.needs_input_grad
-        g_out = torch.ops.aten.tanh_backward(g_act, act)  # (K, A, B)
-        dw4 = torch.bmm(g_out, h3.transpose(1, 2)) if need[3] else None
-        db4 = g_out.sum(2) if need[4] else None
-        g3 = torch.bmm(w4.transpose(1, 2), g_out)  # (K, H, B)
-        torch.ops.aten.tanh_backward.grad_input(g3, h3, grad_input=g3)
-        g3 = g3.view(K * H, B)
-        db3 = g3.sum(1).view(K, H) if need[2] else None
-        g3_mm = g3.to(w3_flat.dtype)  # no copy without a reduced dtype
-        dh2 = torch.mm(g3_mm.t(), w3_flat).to(g3.dtype) if need[0] else None
-        dw3 = torch.mm(g3_mm, h2).to(g3.dtype).view(ctx.w3_shape) if need[1] else None
-        return dh2, dw3, db3, dw4, db4, None
+        return (*actor_heads_backward(ctx.saved_tensors, g_act, ctx.needs_input_grad[:5]), None)
 
 
 def _with_ones(x: torch.Tensor, dim: int) -> torch.Tensor:
@@ -218,113 +271,110 @@ def _with_ones(x: torch.Tensor, dim: int) -> torch.Tensor:
     return torch.cat([x, x.new_ones(shape)], dim)
 
 
-class _CriticHeads(torch.autograd.Function):
+def critic_heads_forward(z, action, u, c, v, d, additive):
     """The critic's per-head part, Q (B, K), from the trunk z (B, H) and the action (B, A) or
-    (B, K, A). Pre-activation form: Q_i = v_i . tanh(z + U_i a_i + c_i) + d_i; additive form:
-    Q_i = v_i . (z + tanh(U_i a_i + c_i)) + d_i, with z = tanh(W2 h1 + b2) already applied.
+    (B, K, A); also returns what `critic_heads_backward` reads. Pre-activation form:
+    Q_i = v_i . tanh(z + U_i a_i + c_i) + d_i; additive form: Q_i = v_i . (z + tanh(U_i a_i +
+    c_i)) + d_i, with z = tanh(W2 h1 + b2) already applied.
 
     Two implementations of the same function: on float32 CPU tensors the fused C kernel
     (`iu.agent.kernels`, 1.7x faster on these tensors at K = 43), otherwise torch ops (GPU,
     float64, no C compiler, `kernels.use_kernels(False)`); the tests hold them equal."""
-
-    @staticmethod
-    def forward(ctx, z, action, u, c, v, d, additive):
-        ctx.additive = additive
-        ctx.fused = kernels.usable(z, action, u, c, v, d, action_size=u.shape[2])
-        if ctx.fused:
-            return _CriticHeads._forward_fused(ctx, z, action, u, c, v, d, additive)
-        K, H, A = u.shape
-        B = z.shape[0]
-        if action.dim() == 2:
-            a_t = action.t()  # (A, B)
-            pre = torch.addmm(c.view(K * H, 1), u.view(K * H, A), a_t).view(K, H, B)
-        else:
-            a_t = action.permute(1, 2, 0)  # (K, A, B); contiguous when it comes from the Actor
-            pre = torch.baddbmm(c.unsqueeze(2), u, a_t)
-        if not additive:
-            pre.add_(z.t().contiguous())  # contiguous: a strided broadcast add is 5x slower
-        h = pre.tanh_()  # (K, H, B)
-        q = torch.baddbmm(d.view(K, 1, 1), v.unsqueeze(1), h).view(K, B)
-        if additive:
-            q.addmm_(v, z.t())  # + v_i . z
-        ctx.save_for_backward(z, a_t, u, v, h)
-        return q.t()
-
-    @staticmethod
-    def _forward_fused(ctx, z, action, u, c, v, d, additive):
-        # The same function through the fused C kernel (iu/agent/critic_heads.c): no (K, H, B)
-        # tensor is stored; the backward pass recomputes the hidden layer.
+    if kernels.usable(z, action, u, c, v, d, action_size=u.shape[2]):
+        # No (K, H, B) tensor is stored: the backward pass recomputes the hidden layer.
         z_t = None if additive else z.t().contiguous()
         a_t = action.t().contiguous() if action.dim() == 2 else action.permute(1, 2, 0).contiguous()
         # u, c, v, d are the module's parameters (or detached views of them): contiguous.
         q = kernels.critic_forward(z_t, a_t, u, c, v, d)  # (K, B)
         if additive:
             q.addmm_(v, z.t())  # + v_i . z
-        ctx.save_for_backward(z, z_t, a_t, u, c, v)
-        return q.t()
+        return q.t(), (True, additive, (z, z_t, a_t, u, c, v))
+    K, H, A = u.shape
+    B = z.shape[0]
+    if action.dim() == 2:
+        a_t = action.t()  # (A, B)
+        pre = torch.addmm(c.view(K * H, 1), u.view(K * H, A), a_t).view(K, H, B)
+    else:
+        a_t = action.permute(1, 2, 0)  # (K, A, B); contiguous when it comes from the Actor
+        pre = torch.baddbmm(c.unsqueeze(2), u, a_t)
+    if not additive:
+        pre.add_(z.t().contiguous())  # contiguous: a strided broadcast add is 5x slower
+    h = pre.tanh_()  # (K, H, B)
+    q = torch.baddbmm(d.view(K, 1, 1), v.unsqueeze(1), h).view(K, B)
+    if additive:
+        q.addmm_(v, z.t())  # + v_i . z
+    return q.t(), (False, additive, (z, a_t, u, v, h))
 
-    @staticmethod
-    def backward(ctx, gq):
-        if ctx.fused:
-            return _CriticHeads._backward_fused(ctx, gq)
-        return _CriticHeads._backward(ctx, gq)
 
-    @staticmethod
-    def _additive_trunk_grads(ctx, g, gq, z, v, dv):
-        """Additive form: Q_i has the extra term v_i . z; add its part of dv (in place) and
-        return dz. None in the pre-activation form."""
-        if not ctx.additive:
-            return None
-        if ctx.needs_input_grad[4]:
-            dv.addmm_(g, z)
-        return torch.mm(gq, v) if ctx.needs_input_grad[0] else None
-
-    @staticmethod
-    def _backward_fused(ctx, gq):
-        z, z_t, a_t, u, c, v = ctx.saved_tensors
-        need = ctx.needs_input_grad
-        g = gq.t().contiguous()  # (K, B)
+def critic_heads_backward(saved, gq, need=(True,) * 6):
+    """Gradients (dz, da, du, dc, dv, dd) of `sum(gq * Q)` (gq (B, K)), None where `need`
+    (one flag per tensor input of `critic_heads_forward`) is False; da has the action's shape."""
+    fused, additive, tensors = saved
+    g = gq.t().contiguous()  # (K, B)
+    if fused:
+        z, z_t, a_t, u, c, v = tensors
         dz_t, du, dc, dv, da = kernels.critic_backward(
-            z_t, a_t, u, c, v, g, need_dz=need[0] and not ctx.additive, need_du=need[2],
+            z_t, a_t, u, c, v, g, need_dz=need[0] and not additive, need_du=need[2],
             need_dc=need[3], need_dv=need[4], need_da=need[1])
         dd = g.sum(1) if need[5] else None
-        dz = _CriticHeads._additive_trunk_grads(ctx, g, gq, z, v, dv)
-        if need[0] and not ctx.additive:
+        dz = _additive_trunk_grads(additive, need, g, gq, z, v, dv)
+        if need[0] and not additive:
             dz = dz_t.t()
         if da is not None:
             da = da.t() if a_t.dim() == 2 else da.permute(2, 0, 1)  # (B, A) | (B, K, A)
-        return dz, da, du, dc, dv, dd, None
+        return dz, da, du, dc, dv, dd
+    z, a_t, u, v, h = tensors
+    K, H, B = h.shape
+    A = u.shape[2]
+    dv = torch.bmm(g.unsqueeze(1), h.transpose(1, 2)).view(K, H) if need[4] else None
+    dd = g.sum(1) if need[5] else None
+    dz = _additive_trunk_grads(additive, need, g, gq, z, v, dv)
+    dpre = torch.mul(v.unsqueeze(2), g.unsqueeze(1))  # (K, H, B)
+    torch.ops.aten.tanh_backward.grad_input(dpre, h, grad_input=dpre)
+    if need[0] and not additive:
+        dz = dpre.sum(0).t()
+    du = dc = da = None
+    # dU and dc in one pass over dpre: the action with a row of ones appended.
+    a1 = _with_ones(a_t, a_t.dim() - 2) if need[2] or need[3] else None  # (A+1, B) | (K, A+1, B)
+    if a_t.dim() == 2:
+        flat = dpre.view(K * H, B)
+        if need[2] or need[3]:
+            duc = torch.mm(a1, flat.t())  # (A+1, K*H)
+            du = duc[:A].t().reshape(K, H, A) if need[2] else None
+            dc = duc[A].view(K, H) if need[3] else None
+        if need[1]:
+            da = torch.mm(flat.t(), u.reshape(K * H, A))
+    else:
+        if need[2] or need[3]:
+            duc = torch.bmm(a1, dpre.transpose(1, 2))  # (K, A+1, H)
+            du = duc[:, :A].transpose(1, 2).contiguous() if need[2] else None
+            dc = duc[:, A].contiguous() if need[3] else None
+        if need[1]:
+            da = torch.bmm(u.transpose(1, 2), dpre).permute(2, 0, 1)  # (B, K, A)
+    return dz, da, du, dc, dv, dd
+
+
+def _additive_trunk_grads(additive, need, g, gq, z, v, dv):
+    """Additive form: Q_i has the extra term v_i . z; add its part of dv (in place) and return
+    dz. None in the pre-activation form."""
+    if not additive:
+        return None
+    if need[4]:
+        dv.addmm_(g, z)
+    return torch.mm(gq, v) if need[0] else None
+
+
+class _CriticHeads(torch.autograd.Function):
+    """`critic_heads_forward` for autograd: in (z, action, u, c, v, d, additive), out Q (B, K)."""
 
     @staticmethod
-    def _backward(ctx, gq):
-        z, a_t, u, v, h = ctx.saved_tensors
-        K, H, B = h.shape
-        A = u.shape[2]
-        need = ctx.needs_input_grad
-        g = gq.t().contiguous()  # (K, B)
-        dv = torch.bmm(g.unsqueeze(1), h.transpose(1, 2)).view(K, H) if need[4] else None
-        dd = g.sum(1) if need[5] else None
-        dz = _CriticHeads._additive_trunk_grads(ctx, g, gq, z, v, dv)
-        dpre = torch.mul(v.unsqueeze(2), g.unsqueeze(1))  # (K, H, B)
-        torch.ops.aten.tanh_backward.grad_input(dpre, h, grad_input=dpre)
-        if need[0] and not ctx.additive:
-            dz = dpre.sum(0).t()
-        du = dc = da = None
-        # dU and dc in one pass over dpre: the action with a row of ones appended.
-        a1 = _with_ones(a_t, a_t.dim() - 2) if need[2] or need[3] else None  # (A+1, B) | (K, A+1, B)
-        if a_t.dim() == 2:
-            flat = dpre.view(K * H, B)
-            if need[2] or need[3]:
-                duc = torch.mm(a1, flat.t())  # (A+1, K*H)
-                du = duc[:A].t().reshape(K, H, A) if need[2] else None
-                dc = duc[A].view(K, H) if need[3] else None
-            if need[1]:
-                da = torch.mm(flat.t(), u.reshape(K * H, A))
-        else:
-            if need[2] or need[3]:
-                duc = torch.bmm(a1, dpre.transpose(1, 2))  # (K, A+1, H)
-                du = duc[:, :A].transpose(1, 2).contiguous() if need[2] else None
-                dc = duc[:, A].contiguous() if need[3] else None
-            if need[1]:
-                da = torch.bmm(u.transpose(1, 2), dpre).permute(2, 0, 1)  # (B, K, A)
-        return dz, da, du, dc, dv, dd, None
+    def forward(ctx, z, action, u, c, v, d, additive):
+        q, (fused, additive, tensors) = critic_heads_forward(z, action, u, c, v, d, additive)
+        ctx.flags = fused, additive
+        ctx.save_for_backward(*tensors)
+        return q
+
+    @staticmethod
+    def backward(ctx, gq):
+        saved = (*ctx.flags, ctx.saved_tensors)
+        return (*critic_heads_backward(saved, gq, ctx.needs_input_grad[:6]), None)
