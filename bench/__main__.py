@@ -84,7 +84,7 @@ def run(quick: bool, skip: set[str], device: str) -> dict:
                   f"{100 * row['fraction_of_limit']:4.1f}% of it)", flush=True)
     if "sb3" not in skip:
         try:
-            results["train_vs_sb3"] = train_vs_sb3.measure(1000 if quick else 3000)
+            results["train_vs_sb3"] = train_vs_sb3.measure(1000 if quick else 3000, 1 if quick else 3)
             r = results["train_vs_sb3"]
             print(f"train K=1: iu {r['iu_steps_per_s']:.0f} steps/s, SB3 {r['sb3_steps_per_s']:.0f} "
                   f"steps/s, ratio {r['ratio']:.2f}", flush=True)

@@ -4,13 +4,16 @@ Both train on `iu/Playroom-v0` (2 blocks, the single task near(red, blue)) with 
 sizes (actor 3 x 200 tanh, critic 400 -> 400 tanh), batch 64, one update per environment step
 after the same warm-up, Ornstein-Uhlenbeck noise, one thread each. The figure is environment
 steps per second including the updates; the setup (building networks, importing) is excluded.
+The two alternate for `rounds` rounds (iu, SB3, iu, SB3, ...) and each side's rate is its median
+over rounds, so that a noisy spell on this shared machine does not fall on one side only.
 
-    python -m bench.train_vs_sb3 [--steps 3000]
+    python -m bench.train_vs_sb3 [--steps 3000] [--rounds 3]
 """
 
 from __future__ import annotations
 
 import argparse
+import statistics
 import tempfile
 import time
 
@@ -29,7 +32,7 @@ def iu_steps_per_s(steps: int) -> float:
         config = TrainConfig(
             experiment="fig3-left", tasks=1, steps=steps, out=f"{tmp}/run",
             eval_every=200 * (steps // 200 + 1), eval_episodes=1, eval_episodes_intentional=1,
-            save_replay=False, threads=1, agent=AgentConfig(warmup=WARMUP),
+            save_replay=False, threads=torch.get_num_threads(), agent=AgentConfig(warmup=WARMUP),
         )
         train(config, progress=False)
         # wall_s counts the training loop only (and one test episode at the end).
@@ -56,23 +59,32 @@ def sb3_steps_per_s(steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
-def measure(steps: int = 3000) -> dict:
-    """Steps per second of iu and SB3 DDPG at K = 1, one thread each, measured back to back."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+def measure(steps: int = 3000, rounds: int = 3, threads: int = 1) -> dict:
+    """Steps per second of iu and SB3 DDPG at K = 1, `threads` torch threads each, in
+    alternating rounds (the median of each side's rounds)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    iu_rates, sb3_rates = [], []
     try:
-        iu_rate = iu_steps_per_s(steps)
-        sb3_rate = sb3_steps_per_s(steps)
+        for _ in range(rounds):
+            iu_rates.append(iu_steps_per_s(steps))
+            sb3_rates.append(sb3_steps_per_s(steps))
     finally:
-        torch.set_num_threads(threads)
-    return {"steps": steps, "iu_steps_per_s": iu_rate, "sb3_steps_per_s": sb3_rate,
-            "ratio": iu_rate / sb3_rate}
+        torch.set_num_threads(previous)
+    iu_rate, sb3_rate = statistics.median(iu_rates), statistics.median(sb3_rates)
+    return {"steps": steps, "rounds": rounds, "threads": threads, "iu_steps_per_s": iu_rate, "sb3_steps_per_s": sb3_rate,
+            "ratio": iu_rate / sb3_rate, "iu_rounds": iu_rates, "sb3_rounds": sb3_rates}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--steps", type=int, default=3000, help="environment steps per side")
-    result = measure(parser.parse_args().steps)
+    parser.add_argument("--steps", type=int, default=3000, help="environment steps per side and round")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating rounds per side (median)")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of each side")
+    args = parser.parse_args()
+    if args.steps < WARMUP + 1 or args.rounds < 1:
+        parser.error(f"--steps must be more than {WARMUP} and --rounds at least 1")
+    result = measure(args.steps, args.rounds, args.threads)
     print(f"iu   DDPG (K=1): {result['iu_steps_per_s']:8.1f} steps/s")
     print(f"SB3  DDPG      : {result['sb3_steps_per_s']:8.1f} steps/s")
     print(f"ratio iu / SB3 : {result['ratio']:8.2f}x  (target >= 2x)")

@@ -104,6 +104,39 @@ def test_head_functions_gradcheck(form):
         assert torch.autograd.gradcheck(_CriticHeads.apply, args)
 
 
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])  # the C kernel | the torch path
+@pytest.mark.parametrize("K,form", [(1, "preactivation"), (4, "preactivation"), (4, "additive")])
+def test_hand_written_backward_matches_autograd(K, form, dtype):
+    """`forward_train` / `backward` / `action_backward` (what the learner uses) give the
+    per-head reference's outputs and autograd's gradients wrt every parameter and the action."""
+    actor = Actor(OBS, ACT, K, 32, generator=_gen()).to(dtype)
+    critic = Critic(OBS, ACT, K, 48, form, generator=_gen(1)).to(dtype)
+    obs = torch.randn(6, OBS, generator=_gen(2), dtype=dtype)
+    ga = torch.randn(6, K, ACT, generator=_gen(3), dtype=dtype)
+    gq = torch.randn(6, K, generator=_gen(4), dtype=dtype)
+    tol = dict(rtol=1e-4, atol=1e-6) if dtype == torch.float32 else dict(rtol=1e-10, atol=1e-12)
+    with torch.no_grad():
+        actions, a_saved = actor.forward_train(obs)
+        a_grads = actor.backward(a_saved, ga)
+        q, c_saved = critic.forward_train(obs, actions)
+        c_grads = critic.backward(c_saved, gq)
+        da = critic.action_backward(c_saved, gq)
+    ref_actions = actor_forward(actor, obs)
+    torch.testing.assert_close(actions, ref_actions, **tol)
+    want = torch.autograd.grad((ref_actions * ga).sum(), [p for _, p in actor.named_parameters()])
+    for (name, _), w in zip(actor.named_parameters(), want):
+        torch.testing.assert_close(a_grads[name], w, **tol)
+    a = ref_actions.detach().requires_grad_()
+    ref_q = critic_forward(critic, obs, a)
+    torch.testing.assert_close(q, ref_q, **tol)
+    names = [n for n, _ in critic.named_parameters()]
+    want = torch.autograd.grad((ref_q * gq).sum(), [a, *(p for _, p in critic.named_parameters())])
+    torch.testing.assert_close(da, want[0], **tol)
+    assert set(c_grads) == set(names)
+    for name, w in zip(names, want[1:]):
+        torch.testing.assert_close(c_grads[name], w, **tol)
+
+
 @pytest.mark.parametrize("heads", [
     [0, 6, 3, 3, 1, 0, 2, 5, 4],  # every head, uneven groups
     [5],  # one row
@@ -171,6 +204,25 @@ def test_critic_loss_gradient_is_td_error():
     delta = torch.tensor([[1.0 + 0.5 - 0.5, 0.0 + 1.0 + 1.0]])
     torch.testing.assert_close(gq, -2 * delta)
     assert gn is None or torch.all(gn == 0)
+
+
+def test_loss_gradients_match_autograd():
+    """The losses' hand-written gradients (the learner's) equal autograd's through
+    `critic_loss` and `actor_loss`, with a terminal transition in the batch."""
+    from iu.agent.losses import actor_loss_and_grad, critic_loss_and_grad
+
+    g = _gen(6)
+    q = torch.randn(5, 3, generator=g, dtype=torch.float64, requires_grad=True)
+    r, q_next = torch.rand(5, 3, generator=g, dtype=torch.float64), torch.randn(5, 3, generator=g, dtype=torch.float64)
+    mask = torch.tensor([1.0, 0.0, 1.0, 1.0, 1.0], dtype=torch.float64)
+    loss = critic_loss(q, r, q_next, mask, 0.9)
+    got_loss, got_grad = critic_loss_and_grad(q.detach(), r, q_next, mask, 0.9)
+    torch.testing.assert_close(got_loss, loss.detach())
+    torch.testing.assert_close(got_grad, torch.autograd.grad(loss, q)[0])
+    loss = actor_loss(q)
+    got_loss, got_grad = actor_loss_and_grad(q.detach())
+    torch.testing.assert_close(got_loss, loss.detach())
+    torch.testing.assert_close(got_grad, torch.autograd.grad(loss, q)[0])
 
 
 # ---------------------------------------------------------------- learner

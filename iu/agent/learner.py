@@ -180,7 +180,7 @@ class Learner:
         s, cfg = self.state, self.config
         obs, action, rewards, next_obs, terminal = batch
         # Target Q'_i(s', mu'_i(s')) of every head at its own target action (eq. 2).
-        next_q = s.target_critic(next_obs, s.target_actor(next_obs))
+        next_q = s.target_critic.forward_train(next_obs, s.target_actor.forward_train(next_obs)[0])[0]
 
         # Critic step (eq. 2-3): every head at the same replayed action a_j.
         q, saved = s.critic.forward_train(obs, action)

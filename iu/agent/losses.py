@@ -46,12 +46,17 @@ def actor_loss(q_at_own_actions: torch.Tensor) -> torch.Tensor:
 def critic_loss_and_grad(q: torch.Tensor, rewards: torch.Tensor, next_q_target: torch.Tensor,
                          discount_mask: torch.Tensor, gamma: float) -> tuple[torch.Tensor, torch.Tensor]:
     """`critic_loss` and its gradient wrt `q`, `-(2/B) delta` (eq. 3's step is along
-    `delta_j^i grad_w Q_i`), for the learner's hand-written backward pass."""
-    delta = td_target(rewards, next_q_target, discount_mask, gamma) - q  # eq. 2
-    return delta.square().sum(dim=1).mean(), delta.mul_(-2.0 / q.shape[0])
+    `delta_j^i grad_w Q_i`), for the learner's hand-written backward pass. The same arithmetic
+    as `td_target` and `critic_loss` in fewer tensor operations (each costs microseconds inside
+    an update; the tests hold the two equal)."""
+    B = q.shape[0]
+    # eq. 2: delta_j^i = r_j^i + gamma m_j Q'_i(s_{j+1}, mu'_i(s_{j+1})) - Q_i(s_j, a_j)
+    delta = torch.addcmul(rewards, discount_mask.reshape(-1, 1), next_q_target, value=gamma).sub_(q)
+    flat = delta.reshape(-1)
+    return torch.dot(flat, flat).div_(B), delta.mul_(-2.0 / B)
 
 
 def actor_loss_and_grad(q_at_own_actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """`actor_loss` and its gradient wrt `q_at_own_actions`, `-1/B` everywhere (eq. 4)."""
     B = q_at_own_actions.shape[0]
-    return actor_loss(q_at_own_actions), torch.full_like(q_at_own_actions, -1.0 / B)
+    return q_at_own_actions.sum().div_(-B), torch.full_like(q_at_own_actions, -1.0 / B)

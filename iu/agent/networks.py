@@ -244,9 +244,13 @@ def actor_heads_backward(saved, g_act, need=(True,) * 5):
     torch.ops.aten.tanh_backward.grad_input(g3, h3, grad_input=g3)
     g3 = g3.view(K * H, B)
     db3 = g3.sum(1).view(K, H) if need[2] else None
-    g3_mm = g3.to(w3_flat.dtype)  # no copy without a reduced dtype
-    dh2 = torch.mm(g3_mm.t(), w3_flat).to(g3.dtype) if need[0] else None
-    dw3 = torch.mm(g3_mm, h2).to(g3.dtype).view(K, H, -1) if need[1] else None
+    if w3_flat.dtype == g3.dtype:
+        dh2 = torch.mm(g3.t(), w3_flat) if need[0] else None
+        dw3 = torch.mm(g3, h2).view(K, H, -1) if need[1] else None
+    else:  # the products in the reduced dtype, promoted back at once
+        g3_mm = g3.to(w3_flat.dtype)
+        dh2 = torch.mm(g3_mm.t(), w3_flat).to(g3.dtype) if need[0] else None
+        dw3 = torch.mm(g3_mm, h2).to(g3.dtype).view(K, H, -1) if need[1] else None
     return dh2, dw3, db3, dw4, db4
 
 

@@ -293,7 +293,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
             noise.reset()
             head = schedule.start_episode(obs, learner)
         # Act: the behaviour head's greedy action plus temporally correlated noise.
-        action = learner.act(obs[None], np.array([head]))[0] + noise.sample()
+        action = learner.act(obs[None], head)[0] + noise.sample()
         action = np.clip(action, -1.0, 1.0).astype(np.float32)
         next_obs, _, _, _, info = env.step(action)
         rewards = info["rewards"]
