@@ -201,7 +201,9 @@ class Critic(nn.Module):
 
 
 # ---------------------------------------------------------------------------------------------
-# The per-head parts as autograd Functions with hand-written backward passes.
+# The per-head parts: forward functions and their hand-written backward passes, called directly
+# by `forward_train` / `backward` (the learner) and, through thin autograd Functions, by
+# `forward` (so the modules stay differentiable for anyone else).
 #
 # Why: at K = 43 the per-head tensors ((B, K, 200) in the actor, (B, K, 400) in the critic) are
 # larger than the L2 cache, so every elementwise op is a pass through memory; autograd's generic
