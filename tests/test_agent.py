@@ -107,7 +107,7 @@ def test_head_functions_gradcheck(form):
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])  # the C kernel | the torch path
 @pytest.mark.parametrize("K,form", [(1, "preactivation"), (4, "preactivation"), (4, "additive")])
 def test_hand_written_backward_matches_autograd(K, form, dtype):
-    """`forward_train` / `backward` / `action_backward` (what the learner uses) give the
+    """`forward_train` / `backward` / `value_and_action_grad` (what the learner uses) give the
     per-head reference's outputs and autograd's gradients wrt every parameter and the action."""
     actor = Actor(OBS, ACT, K, 32, generator=_gen()).to(dtype)
     critic = Critic(OBS, ACT, K, 48, form, generator=_gen(1)).to(dtype)
@@ -120,7 +120,7 @@ def test_hand_written_backward_matches_autograd(K, form, dtype):
         a_grads = actor.backward(a_saved, ga)
         q, c_saved = critic.forward_train(obs, actions)
         c_grads = critic.backward(c_saved, gq)
-        da = critic.action_backward(c_saved, gq)
+        q2, da = critic.value_and_action_grad(obs, actions, gq)
     ref_actions = actor_forward(actor, obs)
     torch.testing.assert_close(actions, ref_actions, **tol)
     want = torch.autograd.grad((ref_actions * ga).sum(), [p for _, p in actor.named_parameters()])
@@ -129,6 +129,7 @@ def test_hand_written_backward_matches_autograd(K, form, dtype):
     a = ref_actions.detach().requires_grad_()
     ref_q = critic_forward(critic, obs, a)
     torch.testing.assert_close(q, ref_q, **tol)
+    torch.testing.assert_close(q2, ref_q, **tol)
     names = [n for n, _ in critic.named_parameters()]
     want = torch.autograd.grad((ref_q * gq).sum(), [a, *(p for _, p in critic.named_parameters())])
     torch.testing.assert_close(da, want[0], **tol)
@@ -209,7 +210,7 @@ def test_critic_loss_gradient_is_td_error():
 def test_loss_gradients_match_autograd():
     """The losses' hand-written gradients (the learner's) equal autograd's through
     `critic_loss` and `actor_loss`, with a terminal transition in the batch."""
-    from iu.agent.losses import actor_loss_and_grad, critic_loss_and_grad
+    from iu.agent.losses import actor_loss_grad, critic_loss_and_grad
 
     g = _gen(6)
     q = torch.randn(5, 3, generator=g, dtype=torch.float64, requires_grad=True)
@@ -220,8 +221,7 @@ def test_loss_gradients_match_autograd():
     torch.testing.assert_close(got_loss, loss.detach())
     torch.testing.assert_close(got_grad, torch.autograd.grad(loss, q)[0])
     loss = actor_loss(q)
-    got_loss, got_grad = actor_loss_and_grad(q.detach())
-    torch.testing.assert_close(got_loss, loss.detach())
+    got_grad = actor_loss_grad(5, 3, dtype=torch.float64)
     torch.testing.assert_close(got_grad, torch.autograd.grad(loss, q)[0])
 
 

@@ -56,6 +56,31 @@ def test_kernel_matches_torch_path_on_two_threads():
         torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("form", ["preactivation", "additive"])
+@pytest.mark.parametrize("per_head", [False, True])
+def test_value_and_action_grad_in_one_pass_matches_torch_path(form, per_head, threads):
+    """The actor step's single kernel pass (Q and dQ/da together) against the torch path's
+    forward and backward."""
+    from iu.agent.networks import critic_heads_value_and_action_grad
+
+    torch.set_num_threads(threads)
+    K, H, A, B = 5, 40, 3, 37
+    g = torch.Generator().manual_seed(11)
+    critic = Critic(6, A, K, H, form, generator=g)
+    params = (critic.u.detach(), critic.c.detach(), critic.v.detach().mul(50), critic.d.detach())
+    z = 2 * torch.randn(B, H, generator=g)
+    action = torch.rand((B, K, A) if per_head else (B, A), generator=g) * 2 - 1
+    gq = torch.randn(B, K, generator=g)
+    outs = {}
+    for fused in (True, False):
+        with kernels.use_kernels(fused):
+            outs[fused] = critic_heads_value_and_action_grad(z, action, *params, form == "additive", gq)
+    for x, y in zip(outs[True], outs[False]):
+        assert x.shape == y.shape
+        torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5 * y.abs().max().item())
+
+
 def test_fast_tanh_is_tanh():
     """The kernel's tanh (a rational approximation) over the whole float range, via Q of one
     unit with v = 1, d = 0: Q = tanh(z)."""

@@ -9,6 +9,8 @@
  *   u    (K, H, A), c (K, H), v (K, H), d (K)
  *   q    (K, B)   out: Q_k = d_k + sum_h v_kh tanh(z_h + c_kh + sum_j u_khj a_j)
  *   g    (K, B)   dL/dQ
+ * The backward pass can also return Q itself (the forward's output, from the same pass over the
+ * hidden layer) for a caller that needs both, as the actor step does.
  * The heads are split over `threads` OpenMP threads. Built with -fopenmp, this library needs
  * libgomp.so.1, which torch has already loaded, so the loader hands it torch's own OpenMP
  * runtime: one thread pool, no second set of spinning threads. The outputs that sum over heads
@@ -52,13 +54,13 @@ static inline float fast_tanh(float x) {
 static const float ZEROS[CHUNK]; /* the trunk of the additive form, where z is added outside */
 
 /* One head's pass over batch columns [0, n): the hidden unit t_b = tanh(c + z_b + u . a_b),
- * then either the forward accumulation q_b += v t_b (q not NULL), or every gradient of the
- * backward pass. Inlined for each small action size A (the switch below), so the compiler
+ * then either the forward accumulation q_b += v t_b (g NULL), or every gradient of the
+ * backward pass (and q_b += v t_b where q is not NULL). Inlined for each small action size A (the switch below), so the compiler
  * unrolls the loops over A; every loop over b is branch-free and vectorises. */
 static inline __attribute__((always_inline)) void head_pass(
     const int A, int n, int B, float c, float v, const float *z, const float *u, const float *a,
     float *q, const float *g, float *dz, float *du, float *dc, float *dv, float *da) {
-    if (q) {
+    if (!g) {
         for (int b = 0; b < n; b++) {
             float x = c + z[b];
             for (int j = 0; j < A; j++) x += u[j] * a[(size_t)j * B + b];
@@ -72,6 +74,7 @@ static inline __attribute__((always_inline)) void head_pass(
         float x = c + z[b];
         for (int j = 0; j < A; j++) x += u[j] * a[(size_t)j * B + b];
         const float t = fast_tanh(x);
+        if (q) q[b] += v * t;
         sv += g[b] * t;
         const float pb = g[b] * v * (1.0f - t * t);
         sc += pb;
@@ -132,13 +135,14 @@ int critic_heads_forward(int K, int H, int A, int B, const float *z_t, const flo
     return 0;
 }
 
-/* Gradients of sum_kb g_kb Q_kb. Any output pointer may be NULL (not needed). dv, dc, du and
- * a per-head da (K, A, B) are written; dz_t and a shared action's da are (threads, H, B) and
- * (threads, A, B) zeroed accumulators, one per thread. Returns 0, or -1 for A > 8. */
+/* Gradients of sum_kb g_kb Q_kb, and Q (K, B) itself where q is not NULL. Any output pointer
+ * may be NULL (not needed). q, dv, dc, du and a per-head da (K, A, B) are written; dz_t and a
+ * shared action's da are (threads, H, B) and (threads, A, B) zeroed accumulators, one per
+ * thread. Returns 0, or -1 for A > 8. */
 int critic_heads_backward(int K, int H, int A, int B, const float *z_t, const float *a,
                           int per_head, const float *u, const float *c, const float *v,
-                          const float *g, float *dz_all, float *du, float *dc, float *dv,
-                          float *da, int threads) {
+                          const float *d, const float *g, float *q, float *dz_all, float *du,
+                          float *dc, float *dv, float *da, int threads) {
     if (A < 1 || A > 8) return -1;
     (void)threads;
 #pragma omp parallel for schedule(static) num_threads(threads)
@@ -148,6 +152,9 @@ int critic_heads_backward(int K, int H, int A, int B, const float *z_t, const fl
         float *dak = da ? (per_head ? da + (size_t)k * A * B : da + (size_t)i * A * B) : NULL;
         float *dz_t = dz_all ? dz_all + (size_t)i * H * B : NULL;
         const float *gk = g + (size_t)k * B;
+        float *qk = q ? q + (size_t)k * B : NULL;
+        if (qk)
+            for (int b = 0; b < B; b++) qk[b] = d[k];
         if (dak && per_head)
             for (size_t i = 0; i < (size_t)A * B; i++) dak[i] = 0.0f;
         for (int h = 0; h < H; h++) {
@@ -162,7 +169,7 @@ int critic_heads_backward(int K, int H, int A, int B, const float *z_t, const fl
             for (int h = 0; h < H; h++) {
                 const size_t kh = (size_t)k * H + h;
                 DISPATCH(A, n, B, c[kh], v[kh], z_t ? z_t + (size_t)h * B + b0 : ZEROS, u + kh * A,
-                         ak + b0, NULL, gk + b0, dz_t ? dz_t + (size_t)h * B + b0 : NULL,
+                         ak + b0, qk ? qk + b0 : NULL, gk + b0, dz_t ? dz_t + (size_t)h * B + b0 : NULL,
                          du ? du + kh * A : NULL, dc ? dc + kh : NULL, dv ? dv + kh : NULL,
                          dak ? dak + b0 : NULL)
             }

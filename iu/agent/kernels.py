@@ -83,7 +83,7 @@ def _build() -> ctypes.CDLL:
     lib = ctypes.CDLL(str(target))
     lib.critic_heads_forward.argtypes = [_I, _I, _I, _I, _P, _P, _I, _P, _P, _P, _P, _P, _I]
     lib.critic_heads_forward.restype = _I
-    lib.critic_heads_backward.argtypes = [_I, _I, _I, _I, _P, _P, _I, _P, _P, _P, _P,
+    lib.critic_heads_backward.argtypes = [_I, _I, _I, _I, _P, _P, _I, _P, _P, _P, _P, _P, _P,
                                           _P, _P, _P, _P, _P, _I]
     lib.critic_heads_backward.restype = _I
     return lib
@@ -154,9 +154,11 @@ def critic_forward(z_t: torch.Tensor | None, a: torch.Tensor, u: torch.Tensor, c
 
 def critic_backward(z_t: torch.Tensor | None, a: torch.Tensor, u: torch.Tensor, c: torch.Tensor,
                     v: torch.Tensor, g: torch.Tensor, *, need_dz: bool, need_du: bool,
-                    need_dc: bool, need_dv: bool, need_da: bool):
+                    need_dc: bool, need_dv: bool, need_da: bool, d: torch.Tensor | None = None):
     """Gradients of `sum(g * Q)` (g: (K, B)) wrt z_t (H, B), u, c, v (the hidden layer's part
-    of dv only) and the action (its own shape); None where not needed."""
+    of dv only) and the action (its own shape), None where not needed; with `d` given, also Q
+    (K, B) itself from the same pass (`critic_forward`'s output), else None. Returns
+    (q, dz, du, dc, dv, da)."""
     K, H, A = u.shape
     B = a.shape[-1]
     per_head = a.dim() == 3
@@ -167,14 +169,15 @@ def critic_backward(z_t: torch.Tensor | None, a: torch.Tensor, u: torch.Tensor, 
         da = torch.empty(K, A, B) if per_head else torch.zeros(n, A, B)
     else:
         da = None
+    q = torch.empty(K, B) if d is not None else None
     du = torch.empty(K, H, A) if need_du else None
     dc = torch.empty(K, H) if need_dc else None
     dv = torch.empty(K, H) if need_dv else None
     _check(_lib.critic_heads_backward(K, H, A, B, _ptr(z_t), a.data_ptr(), int(per_head),
-                                      u.data_ptr(), c.data_ptr(), v.data_ptr(), g.data_ptr(),
-                                      _ptr(dz), _ptr(du), _ptr(dc), _ptr(dv), _ptr(da), n), A)
+                                      u.data_ptr(), c.data_ptr(), v.data_ptr(), _ptr(d), g.data_ptr(),
+                                      _ptr(q), _ptr(dz), _ptr(du), _ptr(dc), _ptr(dv), _ptr(da), n), A)
     if dz is not None:
         dz = dz[0] if n == 1 else dz.sum(0)
     if da is not None and not per_head:
         da = da[0] if n == 1 else da.sum(0)
-    return dz, du, dc, dv, da
+    return q, dz, du, dc, dv, da

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from iu.agent.config import AgentConfig
-from iu.agent.losses import actor_loss_and_grad, critic_loss_and_grad
+from iu.agent.losses import actor_loss, actor_loss_grad, critic_loss_and_grad
 from iu.agent.networks import Actor, Critic
 from iu.agent.replay import Batch
 
@@ -160,6 +160,7 @@ class Learner:
         # Flat, matched parameter lists for the one-call soft update.
         self._targets = [*target_actor.parameters(), *target_critic.parameters()]
         self._onlines = [*actor.parameters(), *critic.parameters()]
+        self._actor_loss_grad_cache: torch.Tensor | None = None
         if self.device.type == "cpu":
             tune_malloc()
 
@@ -191,9 +192,9 @@ class Learner:
         # head's critic at that head's own action; the gradient reaches the actor through the
         # actions only (the critic's parameters are held fixed).
         actions, actor_saved = s.actor.forward_train(obs)
-        q_pi, saved = s.critic.forward_train(obs, actions)
-        a_loss, g_q_pi = actor_loss_and_grad(q_pi)
-        self._actor_step.step(s.actor.backward(actor_saved, s.critic.action_backward(saved, g_q_pi)))
+        q_pi, g_actions = s.critic.value_and_action_grad(obs, actions, self._actor_loss_grad(q))
+        a_loss = actor_loss(q_pi)
+        self._actor_step.step(s.actor.backward(actor_saved, g_actions))
 
         # Soft target update, one fused call over all parameters: t <- t + tau (w - t).
         torch._foreach_lerp_(self._targets, self._onlines, cfg.tau)
@@ -203,6 +204,12 @@ class Learner:
         if as_tensors:
             return metrics
         return {k: v.item() for k, v in metrics.items()}
+
+    def _actor_loss_grad(self, like: torch.Tensor) -> torch.Tensor:
+        """`actor_loss_grad` for batches shaped like `like` (B, K), made once per shape."""
+        if self._actor_loss_grad_cache is None or self._actor_loss_grad_cache.shape != like.shape:
+            self._actor_loss_grad_cache = actor_loss_grad(*like.shape, dtype=like.dtype, device=like.device)
+        return self._actor_loss_grad_cache
 
     # ------------------------------------------------------------------ acting
 

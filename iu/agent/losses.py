@@ -56,7 +56,8 @@ def critic_loss_and_grad(q: torch.Tensor, rewards: torch.Tensor, next_q_target: 
     return torch.dot(flat, flat).div_(B), delta.mul_(-2.0 / B)
 
 
-def actor_loss_and_grad(q_at_own_actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """`actor_loss` and its gradient wrt `q_at_own_actions`, `-1/B` everywhere (eq. 4)."""
-    B = q_at_own_actions.shape[0]
-    return q_at_own_actions.sum().div_(-B), torch.full_like(q_at_own_actions, -1.0 / B)
+def actor_loss_grad(batch_size: int, num_heads: int, **tensor_kw) -> torch.Tensor:
+    """`d actor_loss / d Q_i(s_j, mu_i(s_j)) = -1/B` for every j and i (eq. 4), (B, K): it does
+    not depend on Q, so the learner can pass it to the critic's backward pass together with the
+    forward one. `tensor_kw`: dtype, device."""
+    return torch.full((batch_size, num_heads), -1.0 / batch_size, **tensor_kw)

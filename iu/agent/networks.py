@@ -169,14 +169,17 @@ class Critic(nn.Module):
         """Q of every head, (B, K); `action` is (B, A) or (B, K, A)."""
         return self.heads(self.trunk(obs), action)
 
+    def _trunk_train(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`trunk` without autograd: (h1, z), both (B, H)."""
+        h1 = torch.addmm(self.b1, obs, self.w1.t()).tanh_()
+        if self.form == "preactivation":
+            return h1, torch.mm(h1, self.w2.t())
+        return h1, torch.addmm(self.b2, h1, self.w2.t()).tanh_()
+
     def forward_train(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, tuple]:
         """`forward` without autograd, for `backward`: Q (B, K) and what `backward` reads.
         Call under `torch.no_grad()`."""
-        h1 = torch.addmm(self.b1, obs, self.w1.t()).tanh_()
-        if self.form == "preactivation":
-            z = torch.mm(h1, self.w2.t())
-        else:
-            z = torch.addmm(self.b2, h1, self.w2.t()).tanh_()
+        h1, z = self._trunk_train(obs)
         q, heads = critic_heads_forward(z, action, self.u, self.c, self.v, self.d, self.form == "additive")
         return q, (obs, h1, z, heads)
 
@@ -194,10 +197,14 @@ class Critic(nn.Module):
         grads["w1"], grads["b1"] = torch.mm(g1.t(), obs), g1.sum(0)
         return grads
 
-    def action_backward(self, saved: tuple, gq: torch.Tensor) -> torch.Tensor:
-        """The gradient of `sum(gq * Q)` wrt the action of `forward_train` (its shape), the
-        parameters held fixed (the actor loss, eq. 4)."""
-        return critic_heads_backward(saved[3], gq, (False, True, False, False, False, False))[1]
+    def value_and_action_grad(self, obs: torch.Tensor, action: torch.Tensor,
+                              gq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q (B, K) and the gradient of `sum(gq * Q)` wrt `action` (its shape), the parameters
+        held fixed (the actor loss, eq. 4, whose gradient wrt Q does not depend on Q). Call
+        under `torch.no_grad()`."""
+        _, z = self._trunk_train(obs)
+        return critic_heads_value_and_action_grad(z, action, self.u, self.c, self.v, self.d,
+                                                  self.form == "additive", gq)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -319,7 +326,7 @@ def critic_heads_backward(saved, gq, need=(True,) * 6):
     g = gq.t().contiguous()  # (K, B)
     if fused:
         z, z_t, a_t, u, c, v = tensors
-        dz_t, du, dc, dv, da = kernels.critic_backward(
+        _, dz_t, du, dc, dv, da = kernels.critic_backward(
             z_t, a_t, u, c, v, g, need_dz=need[0] and not additive, need_du=need[2],
             need_dc=need[3], need_dv=need[4], need_da=need[1])
         dd = g.sum(1) if need[5] else None
@@ -358,6 +365,21 @@ def critic_heads_backward(saved, gq, need=(True,) * 6):
         if need[1]:
             da = torch.bmm(u.transpose(1, 2), dpre).permute(2, 0, 1)  # (B, K, A)
     return dz, da, du, dc, dv, dd
+
+
+def critic_heads_value_and_action_grad(z, action, u, c, v, d, additive, gq):
+    """`critic_heads_forward`'s Q and `critic_heads_backward`'s gradient wrt the action, for
+    gq (B, K) known in advance: with the C kernel in one pass over the hidden layer."""
+    if not kernels.usable(z, action, u, c, v, d, gq, action_size=u.shape[2]):
+        q, saved = critic_heads_forward(z, action, u, c, v, d, additive)
+        return q, critic_heads_backward(saved, gq, (False, True, False, False, False, False))[1]
+    z_t = None if additive else z.t().contiguous()
+    a_t = action.t().contiguous() if action.dim() == 2 else action.permute(1, 2, 0).contiguous()
+    q, *_, da = kernels.critic_backward(z_t, a_t, u, c, v, gq.t().contiguous(), need_dz=False,
+                                        need_du=False, need_dc=False, need_dv=False, need_da=True, d=d)
+    if additive:
+        q.addmm_(v, z.t())  # + v_i . z
+    return q.t(), da.t() if a_t.dim() == 2 else da.permute(2, 0, 1)
 
 
 def _additive_trunk_grads(additive, need, g, gq, z, v, dv):
