@@ -206,9 +206,11 @@ class Learner:
         return {k: v.item() for k, v in metrics.items()}
 
     def _actor_loss_grad(self, like: torch.Tensor) -> torch.Tensor:
-        """`actor_loss_grad` for batches shaped like `like` (B, K), made once per shape."""
+        """`actor_loss_grad` for batches shaped like `like` (B, K), made once per shape, as the
+        transposed view of a head-major (K, B) tensor (the critic kernel's layout: no copy)."""
         if self._actor_loss_grad_cache is None or self._actor_loss_grad_cache.shape != like.shape:
-            self._actor_loss_grad_cache = actor_loss_grad(*like.shape, dtype=like.dtype, device=like.device)
+            B, K = like.shape
+            self._actor_loss_grad_cache = actor_loss_grad(B, K, dtype=like.dtype, device=like.device).t().contiguous().t()
         return self._actor_loss_grad_cache
 
     # ------------------------------------------------------------------ acting

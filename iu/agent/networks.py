@@ -170,10 +170,11 @@ class Critic(nn.Module):
         return self.heads(self.trunk(obs), action)
 
     def _trunk_train(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """`trunk` without autograd: (h1, z), both (B, H)."""
+        """`trunk` without autograd: (h1, z), both (B, H). In the pre-activation form z is the
+        transposed view of an (H, B) product, the layout the per-head part reads (no copy)."""
         h1 = torch.addmm(self.b1, obs, self.w1.t()).tanh_()
         if self.form == "preactivation":
-            return h1, torch.mm(h1, self.w2.t())
+            return h1, torch.mm(self.w2, h1.t()).t()
         return h1, torch.addmm(self.b2, h1, self.w2.t()).tanh_()
 
     def forward_train(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, tuple]:
