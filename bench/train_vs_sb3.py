@@ -88,6 +88,8 @@ def main() -> None:
     print(f"iu   DDPG (K=1): {result['iu_steps_per_s']:8.1f} steps/s")
     print(f"SB3  DDPG      : {result['sb3_steps_per_s']:8.1f} steps/s")
     print(f"ratio iu / SB3 : {result['ratio']:8.2f}x  (target >= 2x)")
+    print("rounds (steps/s): iu " + ", ".join(f"{r:.0f}" for r in result["iu_rounds"])
+          + "; SB3 " + ", ".join(f"{r:.0f}" for r in result["sb3_rounds"]))
 
 
 if __name__ == "__main__":

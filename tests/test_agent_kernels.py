@@ -130,3 +130,24 @@ def test_kernel_build_is_cached(tmp_path, monkeypatch):
         assert out.returncode == 0, out.stderr
     built = sorted(p.name for p in tmp_path.iterdir())
     assert len(built) == 1 and built[0].startswith("critic_heads-") and built[0].endswith(".so")
+
+
+def test_kernel_builds_the_source_read_at_import(tmp_path):
+    """A running process compiles the C source its wrappers were imported with, not whatever
+    the file holds later (a source changed under a running sweep once gave its workers a kernel
+    with another signature, and libgomp aborted them)."""
+    code = (
+        "from pathlib import Path\n"
+        "from iu.agent import kernels\n"
+        f"changed = Path({str(tmp_path / 'changed.c')!r})\n"
+        "changed.write_text('this is not C')\n"
+        "kernels.SOURCE = changed  # the file on disk after an upgrade\n"
+        "assert kernels.available()\n"
+        "import torch; from iu.agent.networks import Critic\n"
+        "print(Critic(4, 2, 3, 8)(torch.randn(5, 4), torch.rand(5, 2)).shape)\n"
+    )
+    env = {**__import__("os").environ, "IU_KERNEL_CACHE": str(tmp_path / "cache")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert "torch.Size([5, 3])" in out.stdout
+    assert [p.suffix for p in (tmp_path / "cache").iterdir()] == [".so"]  # no build leftovers

@@ -30,6 +30,10 @@ from pathlib import Path
 import torch
 
 SOURCE = Path(__file__).with_name("critic_heads.c")
+# Read once, at import: a process compiles the source its own wrappers below were written for,
+# even if the file on disk changes while it runs (an upgrade under a running sweep once loaded a
+# kernel with two more arguments than these wrappers pass; libgomp then aborted the workers).
+_SOURCE_TEXT = SOURCE.read_bytes()
 # No -ffast-math: linked into a shared object it sets flush-to-zero for the whole process.
 # These flags let the compiler vectorise the reductions and nothing more.
 FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp", "-fPIC", "-shared",
@@ -61,7 +65,7 @@ def _build() -> ctypes.CDLL:
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not compiler:
         raise RuntimeError("no C compiler (cc or gcc) on PATH")
-    source = SOURCE.read_bytes()
+    source = _SOURCE_TEXT
     key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), compiler.encode(),
                                      _cpu_key().encode()])).hexdigest()[:16]
     cache = Path(os.environ.get("IU_KERNEL_CACHE") or Path.home() / ".cache" / "iu" / "kernels")
@@ -71,15 +75,18 @@ def _build() -> ctypes.CDLL:
         # Build beside the target and rename: concurrent workers never load a half-written file.
         fd, tmp = tempfile.mkstemp(dir=cache, suffix=".so.tmp")
         os.close(fd)
+        src = Path(tmp).with_suffix(".c")
         try:
-            proc = subprocess.run([compiler, *FLAGS, "-o", tmp, str(SOURCE)],
+            src.write_bytes(source)
+            proc = subprocess.run([compiler, *FLAGS, "-o", tmp, str(src)],
                                   capture_output=True, text=True, timeout=120)
             if proc.returncode != 0:
                 raise RuntimeError(f"{compiler} failed: {proc.stderr.strip()[:500]}")
             os.replace(tmp, target)
         finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+            for leftover in (tmp, src):
+                if os.path.exists(leftover):
+                    os.unlink(leftover)
     lib = ctypes.CDLL(str(target))
     lib.critic_heads_forward.argtypes = [_I, _I, _I, _I, _P, _P, _I, _P, _P, _P, _P, _P, _I]
     lib.critic_heads_forward.restype = _I
