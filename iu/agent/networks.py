@@ -296,9 +296,7 @@ def critic_heads_forward(z, action, u, c, v, d, additive):
     float64, no C compiler, `kernels.use_kernels(False)`); the tests hold them equal."""
     if kernels.usable(z, action, u, c, v, d, action_size=u.shape[2]):
         # No (K, H, B) tensor is stored: the backward pass recomputes the hidden layer.
-        z_t = None if additive else z.t().contiguous()
-        a_t = action.t().contiguous() if action.dim() == 2 else action.permute(1, 2, 0).contiguous()
-        # u, c, v, d are the module's parameters (or detached views of them): contiguous.
+        z_t, a_t = _kernel_layout(z, action, additive)
         q = kernels.critic_forward(z_t, a_t, u, c, v, d)  # (K, B)
         if additive:
             q.addmm_(v, z.t())  # + v_i . z
@@ -318,6 +316,16 @@ def critic_heads_forward(z, action, u, c, v, d, additive):
     if additive:
         q.addmm_(v, z.t())  # + v_i . z
     return q.t(), (False, additive, (z, a_t, u, v, h))
+
+
+def _kernel_layout(z, action, additive):
+    """The trunk (H, B) (None in the additive form, where z is added outside the kernel) and
+    the action (A, B) or (K, A, B), contiguous as the C kernel reads them; no copy where they
+    already are (the trunk of `Critic.forward_train`, the actor's head-major actions). The
+    head parameters u, c, v, d are the module's own tensors: contiguous."""
+    z_t = None if additive else z.t().contiguous()
+    a_t = action.t().contiguous() if action.dim() == 2 else action.permute(1, 2, 0).contiguous()
+    return z_t, a_t
 
 
 def critic_heads_backward(saved, gq, need=(True,) * 6):
@@ -374,8 +382,7 @@ def critic_heads_value_and_action_grad(z, action, u, c, v, d, additive, gq):
     if not kernels.usable(z, action, u, c, v, d, gq, action_size=u.shape[2]):
         q, saved = critic_heads_forward(z, action, u, c, v, d, additive)
         return q, critic_heads_backward(saved, gq, (False, True, False, False, False, False))[1]
-    z_t = None if additive else z.t().contiguous()
-    a_t = action.t().contiguous() if action.dim() == 2 else action.permute(1, 2, 0).contiguous()
+    z_t, a_t = _kernel_layout(z, action, additive)
     q, *_, da = kernels.critic_backward(z_t, a_t, u, c, v, gq.t().contiguous(), need_dz=False,
                                         need_du=False, need_dc=False, need_dv=False, need_da=True, d=d)
     if additive:
