@@ -72,8 +72,9 @@ def measure(steps: int = 3000, rounds: int = 3, threads: int = 1) -> dict:
     finally:
         torch.set_num_threads(previous)
     iu_rate, sb3_rate = statistics.median(iu_rates), statistics.median(sb3_rates)
-    return {"steps": steps, "rounds": rounds, "threads": threads, "iu_steps_per_s": iu_rate, "sb3_steps_per_s": sb3_rate,
-            "ratio": iu_rate / sb3_rate, "iu_rounds": iu_rates, "sb3_rounds": sb3_rates}
+    return {"steps": steps, "rounds": rounds, "threads": threads, "iu_steps_per_s": iu_rate,
+            "sb3_steps_per_s": sb3_rate, "ratio": iu_rate / sb3_rate,
+            "iu_rounds": iu_rates, "sb3_rounds": sb3_rates}
 
 
 def main() -> None:

@@ -55,8 +55,10 @@ static const float ZEROS[CHUNK]; /* the trunk of the additive form, where z is a
 
 /* One head's pass over batch columns [0, n): the hidden unit t_b = tanh(c + z_b + u . a_b),
  * then either the forward accumulation q_b += v t_b (g NULL), or every gradient of the
- * backward pass (and q_b += v t_b where q is not NULL). Inlined for each small action size A (the switch below), so the compiler
- * unrolls the loops over A; every loop over b is branch-free and vectorises. */
+ * backward pass (and q_b += v t_b where q is not NULL). Inlined for each small action size A
+ * (the switch below), so the compiler unrolls the loops over A; every loop over b vectorises
+ * (the test of q inside the backward loop is the same for a whole call; the fused actor step
+ * that sets it measured faster than a forward and a backward pass, docs/performance.md). */
 static inline __attribute__((always_inline)) void head_pass(
     const int A, int n, int B, float c, float v, const float *z, const float *u, const float *a,
     float *q, const float *g, float *dz, float *du, float *dc, float *dv, float *da) {

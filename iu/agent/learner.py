@@ -210,7 +210,8 @@ class Learner:
         transposed view of a head-major (K, B) tensor (the critic kernel's layout: no copy)."""
         if self._actor_loss_grad_cache is None or self._actor_loss_grad_cache.shape != like.shape:
             B, K = like.shape
-            self._actor_loss_grad_cache = actor_loss_grad(B, K, dtype=like.dtype, device=like.device).t().contiguous().t()
+            grad = actor_loss_grad(B, K, dtype=like.dtype, device=like.device)
+            self._actor_loss_grad_cache = grad.t().contiguous().t()
         return self._actor_loss_grad_cache
 
     # ------------------------------------------------------------------ acting
