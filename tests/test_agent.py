@@ -8,6 +8,8 @@ import pytest
 import torch
 
 from iu.agent import AgentConfig, Batch, Learner, actor_loss, critic_loss
+from iu.agent import kernels
+from iu.agent.learner import AdamStepper
 from iu.agent.networks import Actor, Critic
 from iu.agent.reference import ReferenceLearner, actor_forward, critic_forward
 
@@ -363,6 +365,56 @@ def test_update_as_tensors_and_bfloat16():
     # bf16-rounded layer-3 products: close to, not equal to, the float32 learner.
     assert m["critic_loss"].item() == pytest.approx(m32["critic_loss"], rel=0.05)
     assert _max_diff(learner.state.actor.parameters(), fp32.state.actor.parameters()) > 0
+
+
+def test_bfloat16_shadows_track_the_weights_and_resume():
+    """With the C kernels, the bf16 learner keeps bf16 copies of the online and target W3 that
+    the updates write; they equal bf16(W3) after every update, after loading a checkpoint, and
+    a resumed learner continues exactly as the original."""
+    if not kernels.available():
+        pytest.skip("no C compiler: the bf16 products convert W3 at each call")
+    cfg = _small_config(precision="bfloat16", tau=0.05)
+    a = Learner(cfg, OBS, ACT, 3, seed=0)
+    s = a.state
+
+    def in_step():
+        assert torch.equal(a._w3_shadow, s.actor.w3.detach().to(torch.bfloat16))
+        assert torch.equal(a._target_w3_shadow, s.target_actor.w3.detach().to(torch.bfloat16))
+
+    in_step()
+    for i in range(4):  # the first update creates Adam's state (torch's step), then the kernel's
+        w3, tw3 = s.actor.w3.detach().clone(), s.target_actor.w3.detach().clone()
+        a.update(_batch(8, 3, seed=i))
+        assert not torch.equal(w3, s.actor.w3) and not torch.equal(tw3, s.target_actor.w3)
+        in_step()
+    b = Learner(cfg, OBS, ACT, 3, seed=7)
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    assert torch.equal(b._w3_shadow, a._w3_shadow) and torch.equal(b._target_w3_shadow, a._target_w3_shadow)
+    for i in range(4, 7):
+        assert a.update(_batch(8, 3, seed=i)) == b.update(_batch(8, 3, seed=i))
+    for net in ("actor", "critic", "target_actor", "target_critic"):
+        assert _max_diff(getattr(a.state, net).parameters(), getattr(b.state, net).parameters()) == 0.0
+    in_step()
+
+
+def test_bfloat16_shadowed_step_matches_the_converting_step():
+    """The learner's bf16 path (shadows, the kernel's Adam reading the bf16 gradient) against
+    the same networks stepped the plain way (W3 converted at each call, the gradient promoted,
+    torch's Adam and lerp): the same update within float rounding."""
+    if not kernels.available():
+        pytest.skip("no C compiler")
+    cfg = _small_config(precision="bfloat16", tau=0.05)
+    learner = Learner(cfg, OBS, ACT, 3, seed=1)
+    plain = copy.deepcopy(learner)
+    plain._w3_shadow = plain._target_w3_shadow = None  # as without the kernels
+    plain._actor_step = AdamStepper(plain.state.actor_opt, plain.state.actor)
+    plain._targets = [*plain.state.target_actor.parameters(), *plain.state.target_critic.parameters()]
+    plain._onlines = [*plain.state.actor.parameters(), *plain.state.critic.parameters()]
+    for i in range(5):
+        m, m_plain = learner.update(_batch(16, 3, seed=i)), plain.update(_batch(16, 3, seed=i))
+        assert m == pytest.approx(m_plain, rel=1e-4, abs=1e-6)
+    for net in ("actor", "critic", "target_actor", "target_critic"):
+        assert _max_diff(getattr(learner.state, net).parameters(), getattr(plain.state, net).parameters()) < 1e-5
 
 
 def test_bfloat16_actor_heads_match_float32_within_bf16_rounding():

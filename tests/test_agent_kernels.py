@@ -1,4 +1,5 @@
-"""The fused C kernel of the critic's per-head part against the torch path it replaces."""
+"""The fused C kernels against the torch operations they replace: the critic's per-head part,
+and the bfloat16 path's Adam step, soft update and bias + tanh."""
 
 import subprocess
 import sys
@@ -113,6 +114,13 @@ def test_without_a_compiler_the_torch_path_is_used(tmp_path):
         "    assert not kernels.available()\n"
         "assert any('unavailable' in str(x.message) for x in w), w\n"
         "print(Critic(4, 2, 3, 8)(torch.randn(5, 4), torch.rand(5, 2)).shape)\n"
+        "from iu.agent.config import AgentConfig\n"
+        "from iu.agent.learner import Learner\n"
+        "from iu.agent.replay import Batch\n"
+        "L = Learner(AgentConfig(actor_hidden=16, critic_hidden=16, precision='bfloat16'), 4, 2, 3)\n"
+        "assert L._w3_shadow is None  # no kernels: the bf16 products convert W3 at each call\n"
+        "b = Batch(torch.randn(8, 4), torch.rand(8, 2), torch.rand(8, 3), torch.randn(8, 4), torch.zeros(8))\n"
+        "for _ in range(2): L.update(b)\n"
     )
     env = {"PATH": str(tmp_path), "CC": str(tmp_path / "no-such-cc"), "IU_KERNEL_CACHE": str(tmp_path),
            "HOME": str(tmp_path)}
@@ -129,7 +137,7 @@ def test_kernel_build_is_cached(tmp_path, monkeypatch):
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
         assert out.returncode == 0, out.stderr
     built = sorted(p.name for p in tmp_path.iterdir())
-    assert len(built) == 1 and built[0].startswith("critic_heads-") and built[0].endswith(".so")
+    assert len(built) == 1 and built[0].startswith("iu_kernels-") and built[0].endswith(".so")
 
 
 def test_kernel_builds_the_source_read_at_import(tmp_path):
@@ -141,7 +149,7 @@ def test_kernel_builds_the_source_read_at_import(tmp_path):
         "from iu.agent import kernels\n"
         f"changed = Path({str(tmp_path / 'changed.c')!r})\n"
         "changed.write_text('this is not C')\n"
-        "kernels.SOURCE = changed  # the file on disk after an upgrade\n"
+        "kernels.SOURCES = (changed, changed)  # the files on disk after an upgrade\n"
         "assert kernels.available()\n"
         "import torch; from iu.agent.networks import Critic\n"
         "print(Critic(4, 2, 3, 8)(torch.randn(5, 4), torch.rand(5, 2)).shape)\n"
@@ -151,3 +159,75 @@ def test_kernel_builds_the_source_read_at_import(tmp_path):
     assert out.returncode == 0, out.stderr
     assert "torch.Size([5, 3])" in out.stdout
     assert [p.suffix for p in (tmp_path / "cache").iterdir()] == [".so"]  # no build leftovers
+
+
+# ---------------------------------------------------------------- the bfloat16 path (bf16_path.c)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("grad_dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("weight_decay", [0.0, 1e-2])
+@pytest.mark.parametrize("n", [1, 37, 70_001])  # 70_001: split over two threads, odd tail
+def test_adam_step_is_torch_adam(threads, grad_dtype, weight_decay, n):
+    """Six steps of the kernel against torch's fused Adam from the same state (a bf16 gradient
+    promoted for torch): equal within a float ulp or two, the shadow exactly bf16(param)."""
+    torch.set_num_threads(threads)
+    g = torch.Generator().manual_seed(n)
+    p = torch.randn(n, generator=g)
+    ref = p.clone()
+    opt = torch.optim.Adam([ref], lr=3e-3, betas=(0.8, 0.99), eps=1e-6, weight_decay=weight_decay,
+                           fused=True)
+    m, v = torch.zeros(n), torch.zeros(n)
+    shadow = torch.empty(n, dtype=torch.bfloat16)
+    for step in range(1, 7):
+        grad = torch.randn(n, generator=g).to(grad_dtype)
+        ref.grad = grad.float()
+        opt.step()
+        kernels.adam_step(p, grad, m, v, lr=3e-3, beta1=0.8, beta2=0.99, eps=1e-6,
+                          weight_decay=weight_decay, step=step, shadow=shadow)
+    state = opt.state[ref]
+    torch.testing.assert_close(p, ref, rtol=0, atol=1e-6)
+    torch.testing.assert_close(m, state["exp_avg"], rtol=1e-6, atol=1e-7)
+    torch.testing.assert_close(v, state["exp_avg_sq"], rtol=1e-6, atol=1e-9)
+    assert torch.equal(shadow, p.to(torch.bfloat16))
+    assert not torch.equal(p, p.to(torch.bfloat16).float())  # the master weights stay float32
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_lerp_step_is_torch_lerp(threads):
+    torch.set_num_threads(threads)
+    g = torch.Generator().manual_seed(0)
+    target, online = torch.randn(70_001, generator=g), torch.randn(70_001, generator=g)
+    expected = target.clone().lerp_(online, 0.005)
+    shadow = torch.empty(70_001, dtype=torch.bfloat16)
+    kernels.lerp_step(target, online, 0.005, shadow)
+    assert torch.equal(target, expected)  # bitwise: the same single rounding
+    assert torch.equal(shadow, target.to(torch.bfloat16))
+    kernels.lerp_step(target, online, 0.005)  # no shadow
+    assert torch.equal(target, expected.lerp_(online, 0.005))
+
+
+def test_bias_tanh_bf16_is_the_torch_expression():
+    g = torch.Generator().manual_seed(0)
+    x = (torch.randn(301, 67, generator=g) * 3).to(torch.bfloat16)
+    bias = torch.randn(301, generator=g)
+    out = kernels.bias_tanh_bf16(x, bias)
+    assert out.dtype == torch.float32 and out.shape == (301, 67)
+    torch.testing.assert_close(out, torch.tanh(x.float() + bias[:, None]), rtol=0, atol=5e-7)
+
+
+def test_bf16_path_kernels_name_a_bad_argument():
+    p, m, v = torch.zeros(4), torch.zeros(4), torch.zeros(4)
+    adam = dict(lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8, weight_decay=0.0, step=1)
+    with pytest.raises(ValueError, match="grad must be"):
+        kernels.adam_step(p, torch.zeros(5), m, v, **adam)  # wrong size
+    with pytest.raises(ValueError, match="exp_avg_sq must be"):
+        kernels.adam_step(p, torch.zeros(4), m, torch.zeros(4, dtype=torch.float64), **adam)
+    with pytest.raises(ValueError, match="shadow must be"):
+        kernels.adam_step(p, torch.zeros(4), m, v, **adam, shadow=torch.zeros(4))  # not bf16
+    with pytest.raises(ValueError, match="online must be"):
+        kernels.lerp_step(p, torch.zeros(8)[::2], 0.01)  # not contiguous
+    with pytest.raises(ValueError, match="tau"):
+        kernels.lerp_step(p, torch.zeros(4), 0.7)
+    with pytest.raises(ValueError, match="bias must be"):
+        kernels.bias_tanh_bf16(torch.zeros(3, 2, dtype=torch.bfloat16), torch.zeros(2))

@@ -1,12 +1,13 @@
-"""The fused CPU kernel of the critic's per-head part (`critic_heads.c`), compiled on first use.
+"""The fused CPU kernels, compiled on first use: the critic's per-head part (`critic_heads.c`)
+and the fused passes of the bfloat16 path (`bf16_path.c`, see its header).
 
-Why: at K = 43 the critic's per-head tensors (K, 400, B) do not fit in the L2 cache, and the
+Why the critic kernel: at K = 43 the critic's per-head tensors (K, 400, B) do not fit in the L2 cache, and the
 plain torch path makes about ten passes over them per update (the addmm of the action, the
 trunk add, tanh, the product with v, and as many again backwards). The C kernel keeps each
 head's hidden row in registers and L1; the backward pass recomputes it. See docs/performance.md
 for what it bought.
 
-The source is compiled with the system C compiler (`$CC`, else `cc`) into a cache folder
+The sources are compiled together with the system C compiler (`$CC`, else `cc`) into a cache folder
 (`$IU_KERNEL_CACHE`, else `~/.cache/iu/kernels`), keyed by the source, the flags and the CPU,
 and loaded with ctypes; it splits the heads over torch's OpenMP threads. Where
 there is no compiler, the build fails, or `IU_KERNELS=0` is set, `available()` is False and the
@@ -29,11 +30,12 @@ from pathlib import Path
 
 import torch
 
-SOURCE = Path(__file__).with_name("critic_heads.c")
-# Read once, at import: a process compiles the source its own wrappers below were written for,
-# even if the file on disk changes while it runs (an upgrade under a running sweep once loaded a
+# Compiled as one translation unit, in this order (bf16_path.c uses critic_heads.c's tanh).
+SOURCES = (Path(__file__).with_name("critic_heads.c"), Path(__file__).with_name("bf16_path.c"))
+# Read once, at import: a process compiles the sources its own wrappers below were written for,
+# even if the files on disk change while it runs (an upgrade under a running sweep once loaded a
 # kernel with two more arguments than these wrappers pass; libgomp then aborted the workers).
-_SOURCE_TEXT = SOURCE.read_bytes()
+_SOURCE_TEXTS = tuple(path.read_bytes() for path in SOURCES)
 # No -ffast-math: linked into a shared object it sets flush-to-zero for the whole process.
 # These flags let the compiler vectorise the reductions and nothing more.
 FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp", "-fPIC", "-shared",
@@ -65,11 +67,10 @@ def _build() -> ctypes.CDLL:
     compiler = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc")
     if not compiler:
         raise RuntimeError("no C compiler (cc or gcc) on PATH")
-    source = _SOURCE_TEXT
-    key = hashlib.sha256(b"\0".join([source, " ".join(FLAGS).encode(), compiler.encode(),
+    key = hashlib.sha256(b"\0".join([*_SOURCE_TEXTS, " ".join(FLAGS).encode(), compiler.encode(),
                                      _cpu_key().encode()])).hexdigest()[:16]
     cache = Path(os.environ.get("IU_KERNEL_CACHE") or Path.home() / ".cache" / "iu" / "kernels")
-    target = cache / f"critic_heads-{key}.so"
+    target = cache / f"iu_kernels-{key}.so"
     if not target.is_file():
         cache.mkdir(parents=True, exist_ok=True)
         # Build beside the target and rename: concurrent workers never load a half-written file.
@@ -77,8 +78,8 @@ def _build() -> ctypes.CDLL:
         os.close(fd)
         src = Path(tmp).with_suffix(".c")
         try:
-            src.write_bytes(source)
-            proc = subprocess.run([compiler, *FLAGS, "-o", tmp, str(src)],
+            src.write_bytes(b"\n".join(_SOURCE_TEXTS))
+            proc = subprocess.run([compiler, *FLAGS, "-o", tmp, str(src), "-lm"],
                                   capture_output=True, text=True, timeout=120)
             if proc.returncode != 0:
                 raise RuntimeError(f"{compiler} failed: {proc.stderr.strip()[:500]}")
@@ -93,6 +94,13 @@ def _build() -> ctypes.CDLL:
     lib.critic_heads_backward.argtypes = [_I, _I, _I, _I, _P, _P, _I, _P, _P, _P, _P, _P, _P,
                                           _P, _P, _P, _P, _P, _I]
     lib.critic_heads_backward.restype = _I
+    _D, _L = ctypes.c_double, ctypes.c_long
+    lib.adam_step.argtypes = [_L, _P, _P, _P, _P, _P, _D, _D, _D, _D, _D, _D, _P, _I]
+    lib.adam_step.restype = None
+    lib.lerp_step.argtypes = [_L, _P, _P, _D, _P, _I]
+    lib.lerp_step.restype = None
+    lib.bias_tanh_bf16.argtypes = [_L, _L, _P, _P, _P, _I]
+    lib.bias_tanh_bf16.restype = None
     return lib
 
 
@@ -107,7 +115,7 @@ def available() -> bool:
                 try:
                     _lib = _build()
                 except (OSError, RuntimeError, subprocess.SubprocessError) as e:
-                    warnings.warn(f"iu: the fused critic kernel is unavailable ({e}); "
+                    warnings.warn(f"iu: the fused kernels are unavailable ({e}); "
                                   "using the plain torch path", RuntimeWarning, stacklevel=2)
             _tried = True
     return _lib is not None
@@ -188,3 +196,54 @@ def critic_backward(z_t: torch.Tensor | None, a: torch.Tensor, u: torch.Tensor, 
     if da is not None and not per_head:
         da = da[0] if n == 1 else da.sum(0)
     return q, dz, du, dc, dv, da
+
+
+def _flat(t: torch.Tensor, dtype: torch.dtype, n: int, name: str) -> None:
+    if t.dtype != dtype or t.device.type != "cpu" or not t.is_contiguous() or t.numel() != n:
+        raise ValueError(f"{name} must be a contiguous {dtype} CPU tensor of {n} values, "
+                         f"got {t.dtype} {tuple(t.shape)} on {t.device}")
+
+
+def adam_step(param: torch.Tensor, grad: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
+              *, lr: float, beta1: float, beta2: float, eps: float, weight_decay: float, step: float,
+              shadow: torch.Tensor | None = None) -> None:
+    """One step of torch's Adam on `param` in place (`step` counts this step; `grad` float32 or
+    bfloat16), writing bfloat16(param) to `shadow` in the same pass where given."""
+    n = param.numel()
+    _flat(param, torch.float32, n, "param")
+    if grad.dtype != torch.bfloat16:
+        _flat(grad, torch.float32, n, "grad")
+    else:
+        _flat(grad, torch.bfloat16, n, "grad")
+    _flat(exp_avg, torch.float32, n, "exp_avg")
+    _flat(exp_avg_sq, torch.float32, n, "exp_avg_sq")
+    if shadow is not None:
+        _flat(shadow, torch.bfloat16, n, "shadow")
+    g32, g16 = (grad, None) if grad.dtype == torch.float32 else (None, grad)
+    _lib.adam_step(n, param.data_ptr(), _ptr(g32), _ptr(g16), exp_avg.data_ptr(), exp_avg_sq.data_ptr(),
+                   lr, beta1, beta2, eps, weight_decay, step, _ptr(shadow), torch.get_num_threads())
+
+
+def lerp_step(target: torch.Tensor, online: torch.Tensor, tau: float,
+              shadow: torch.Tensor | None = None) -> None:
+    """`target.lerp_(online, tau)` (tau < 0.5) in place, writing bfloat16(target) to `shadow` in
+    the same pass where given."""
+    n = target.numel()
+    _flat(target, torch.float32, n, "target")
+    _flat(online, torch.float32, n, "online")
+    if not 0.0 <= tau < 0.5:
+        raise ValueError(f"tau must be in [0, 0.5), got {tau}")
+    if shadow is not None:
+        _flat(shadow, torch.bfloat16, n, "shadow")
+    _lib.lerp_step(n, target.data_ptr(), online.data_ptr(), tau, _ptr(shadow), torch.get_num_threads())
+
+
+def bias_tanh_bf16(x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """`tanh(x.float() + bias[:, None])` as a new float32 tensor, for x (rows, cols) bfloat16 and
+    bias (rows,) float32, in one pass (tanh within a few float ulps of torch's)."""
+    rows, cols = x.shape
+    _flat(x, torch.bfloat16, rows * cols, "x")
+    _flat(bias, torch.float32, rows, "bias")
+    out = torch.empty(rows, cols)
+    _lib.bias_tanh_bf16(rows, cols, x.data_ptr(), bias.data_ptr(), out.data_ptr(), torch.get_num_threads())
+    return out

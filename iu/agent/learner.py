@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from iu.agent import kernels
 from iu.agent.config import AgentConfig
 from iu.agent.losses import actor_loss, actor_loss_grad, critic_loss_and_grad
 from iu.agent.networks import Actor, Critic
@@ -72,18 +73,35 @@ class AdamStepper:
     hold the two exactly equal), with the argument lists built once instead of at every step:
     about 0.3 ms an update, 10% at K = 1. Where the fast path does not apply (no state yet, a
     non-fused Adam, amsgrad and the like) it calls `opt.step()`. Call `reset()` after
-    `opt.load_state_dict`, which replaces the state tensors."""
+    `opt.load_state_dict`, which replaces the state tensors.
 
-    def __init__(self, opt: torch.optim.Adam, module: torch.nn.Module | None = None):
+    `shadows` maps parameter names to bfloat16 tensors of the same shape that the step keeps
+    equal to bfloat16(parameter): those parameters take their step in `kernels.adam_step`, which
+    writes the copy in the same pass and reads a bfloat16 gradient as it comes (the same Adam,
+    within float rounding; the tests compare them)."""
+
+    def __init__(self, opt: torch.optim.Adam, module: torch.nn.Module | None = None,
+                 shadows: dict[str, torch.Tensor] | None = None):
         self.opt = opt
         self.params = [p for g in opt.param_groups for p in g["params"]]
         # The parameters' names in `module`, for `step(grads)` with gradients by name.
         names = {id(p): n for n, p in module.named_parameters()} if module is not None else {}
         self.names = [names.get(id(p)) for p in self.params]
+        self.shadows = dict(shadows or {})
+        unknown = set(self.shadows) - set(self.names)
+        if unknown:
+            raise ValueError(f"AdamStepper shadows name no parameter of the module: {sorted(unknown)}")
+        self._lowp_grads: dict[str, torch.Tensor] = {}
         self._plan: list | bool | None = None  # None: not built yet; False: use opt.step()
 
     def reset(self) -> None:
         self._plan = None
+
+    def refresh_shadows(self) -> None:
+        """Set every shadow from its parameter (after the parameters changed outside `step`)."""
+        for p, name in zip(self.params, self.names):
+            if name in self.shadows:
+                self.shadows[name].copy_(p.detach())
 
     def _make_plan(self) -> list | bool:
         opt = self.opt
@@ -95,29 +113,55 @@ class AdamStepper:
                     or group.get("decoupled_weight_decay") or group.get("capturable") \
                     or group.get("differentiable") or torch.is_tensor(group["lr"]):
                 return False
-            states = [opt.state[p] for p in group["params"]]
-            plan.append((group, group["params"], [s["exp_avg"] for s in states],
-                         [s["exp_avg_sq"] for s in states], [s["step"] for s in states]))
+            name_of = dict(zip(map(id, self.params), self.names))
+            fused = [p for p in group["params"] if name_of[id(p)] not in self.shadows]
+            shadowed = [(p, name_of[id(p)]) for p in group["params"] if name_of[id(p)] in self.shadows]
+            plan.append((group, fused, [opt.state[p]["exp_avg"] for p in fused],
+                         [opt.state[p]["exp_avg_sq"] for p in fused],
+                         [opt.state[p]["step"] for p in group["params"]],
+                         [opt.state[p]["step"] for p in fused],
+                         [(p, name, opt.state[p]) for p, name in shadowed]))
         return plan
 
     def step(self, grads: dict[str, torch.Tensor] | None = None) -> None:
         """One Adam step from the parameters' `.grad`, or first set them from `grads` (by name
-        in the module given to the constructor)."""
+        in the module given to the constructor; a shadowed parameter's gradient may be
+        bfloat16)."""
         if grads is not None:
             for p, name in zip(self.params, self.names):
-                p.grad = grads[name]
+                if name in self.shadows:  # may be bf16, which `.grad` of a float32 tensor refuses
+                    self._lowp_grads[name] = grads[name]
+                    p.grad = None
+                else:
+                    p.grad = grads[name]
         if self._plan is None and all(p in self.opt.state for p in self.params):
             self._plan = self._make_plan()
-        if not self._plan or any(p.grad is None for p in self.params):
-            self.opt.step()
+        ready = all(p.grad is not None or name in self._lowp_grads for p, name in zip(self.params, self.names))
+        if not self._plan or not ready:
+            self._step_with_opt()
             return
-        for group, params, exp_avgs, exp_avg_sqs, steps in self._plan:
-            torch._foreach_add_(steps, 1)
+        for group, params, exp_avgs, exp_avg_sqs, all_steps, steps, shadowed in self._plan:
+            torch._foreach_add_(all_steps, 1)
             beta1, beta2 = group["betas"]
-            torch._fused_adam_(params, [p.grad for p in params], exp_avgs, exp_avg_sqs, [], steps,
-                               lr=group["lr"], beta1=beta1, beta2=beta2,
-                               weight_decay=group["weight_decay"], eps=group["eps"],
-                               amsgrad=False, maximize=False)
+            if params:
+                torch._fused_adam_(params, [p.grad for p in params], exp_avgs, exp_avg_sqs, [],
+                                   steps, lr=group["lr"], beta1=beta1, beta2=beta2,
+                                   weight_decay=group["weight_decay"], eps=group["eps"],
+                                   amsgrad=False, maximize=False)
+            for p, name, state in shadowed:
+                kernels.adam_step(p.detach(), self._lowp_grads.pop(name), state["exp_avg"],
+                                  state["exp_avg_sq"], lr=group["lr"], beta1=beta1, beta2=beta2,
+                                  eps=group["eps"], weight_decay=group["weight_decay"],
+                                  step=state["step"].item(), shadow=self.shadows[name])
+
+    def _step_with_opt(self) -> None:
+        # The optimiser's own step (the first one, which creates its state, or a non-fused Adam):
+        # the shadowed parameters' gradients promoted to `.grad`, their shadows set after.
+        for p, name in zip(self.params, self.names):
+            if name in self._lowp_grads:
+                p.grad = self._lowp_grads.pop(name).to(p.dtype)
+        self.opt.step()
+        self.refresh_shadows()
 
 
 class Learner:
@@ -155,11 +199,23 @@ class Learner:
             actor_opt=_adam(actor.parameters(), config.actor_lr),
             critic_opt=_adam(critic_groups, config.critic_lr),
         )
-        self._actor_step = AdamStepper(self.state.actor_opt, actor)
+        # bfloat16 shadows of the online and the target W3, kept current by the Adam step and
+        # the soft update in the same pass (kernels.adam_step / lerp_step), so that no update
+        # converts W3 (about 1 ms each for the two at K = 43). Without the C kernels (GPU, no
+        # compiler) the bf16 products convert W3 at each call instead.
+        self._w3_shadow = self._target_w3_shadow = None
+        if actor.matmul_dtype is not None and self.device.type == "cpu" and kernels.available():
+            self._w3_shadow = actor.w3.detach().to(actor.matmul_dtype)
+            self._target_w3_shadow = target_actor.w3.detach().to(actor.matmul_dtype)
+        shadows = {"w3": self._w3_shadow} if self._w3_shadow is not None else {}
+        self._actor_step = AdamStepper(self.state.actor_opt, actor, shadows)
         self._critic_step = AdamStepper(self.state.critic_opt, critic)
-        # Flat, matched parameter lists for the one-call soft update.
-        self._targets = [*target_actor.parameters(), *target_critic.parameters()]
-        self._onlines = [*actor.parameters(), *critic.parameters()]
+        # Flat, matched parameter lists for the one-call soft update (the shadowed W3 apart).
+        pairs = [*zip(target_actor.parameters(), actor.parameters()),
+                 *zip(target_critic.parameters(), critic.parameters())]
+        if self._w3_shadow is not None:
+            pairs = [(t, w) for t, w in pairs if t is not target_actor.w3]
+        self._targets, self._onlines = [t for t, _ in pairs], [w for _, w in pairs]
         self._actor_loss_grad_cache: torch.Tensor | None = None
         if self.device.type == "cpu":
             tune_malloc()
@@ -181,7 +237,8 @@ class Learner:
         s, cfg = self.state, self.config
         obs, action, rewards, next_obs, terminal = batch
         # Target Q'_i(s', mu'_i(s')) of every head at its own target action (eq. 2).
-        next_q = s.target_critic.forward_train(next_obs, s.target_actor.forward_train(next_obs)[0])[0]
+        next_q = s.target_critic.forward_train(
+            next_obs, s.target_actor.forward_train(next_obs, self._target_w3_shadow)[0])[0]
 
         # Critic step (eq. 2-3): every head at the same replayed action a_j.
         q, saved = s.critic.forward_train(obs, action)
@@ -191,13 +248,16 @@ class Learner:
         # Actor step (eq. 4) through the updated critic (Lillicrap's Algorithm 1 order): every
         # head's critic at that head's own action; the gradient reaches the actor through the
         # actions only (the critic's parameters are held fixed).
-        actions, actor_saved = s.actor.forward_train(obs)
+        actions, actor_saved = s.actor.forward_train(obs, self._w3_shadow)
         q_pi, g_actions = s.critic.value_and_action_grad(obs, actions, self._actor_loss_grad(q))
         a_loss = actor_loss(q_pi)
-        self._actor_step.step(s.actor.backward(actor_saved, g_actions))
+        shadowed = self._w3_shadow is not None
+        self._actor_step.step(s.actor.backward(actor_saved, g_actions, lowp_grad=shadowed))
 
         # Soft target update, one fused call over all parameters: t <- t + tau (w - t).
         torch._foreach_lerp_(self._targets, self._onlines, cfg.tau)
+        if shadowed:
+            kernels.lerp_step(s.target_actor.w3.detach(), s.actor.w3.detach(), cfg.tau, self._target_w3_shadow)
         s.num_updates += 1
 
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": q.mean()}
@@ -283,4 +343,12 @@ class Learner:
             getattr(s, name).load_state_dict(state[name])
         self._actor_step.reset()  # the optimisers' state tensors were replaced
         self._critic_step.reset()
+        self.refresh_shadows()
         s.num_updates = int(state["num_updates"])
+
+    def refresh_shadows(self) -> None:
+        """Set the bf16 shadows of W3 from the parameters. The updates keep them current; call
+        this after changing the parameters in any other way (loading does it)."""
+        if self._w3_shadow is not None:
+            self._w3_shadow.copy_(self.state.actor.w3.detach())
+            self._target_w3_shadow.copy_(self.state.target_actor.w3.detach())

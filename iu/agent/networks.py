@@ -63,19 +63,22 @@ class Actor(nn.Module):
         actions = _ActorHeads.apply(self.torso(obs), self.w3, self.b3, self.w4, self.b4, self.matmul_dtype)
         return actions.permute(2, 0, 1)
 
-    def forward_train(self, obs: torch.Tensor) -> tuple[torch.Tensor, tuple]:
+    def forward_train(self, obs: torch.Tensor, w3_lowp: torch.Tensor | None = None) -> tuple[torch.Tensor, tuple]:
         """`forward` without autograd, for `backward`: the actions (B, K, A) and what
-        `backward` reads. Call under `torch.no_grad()`."""
+        `backward` reads. `w3_lowp`: a copy of W3 in `matmul_dtype` kept current by the caller
+        (the learner's bf16 shadow), used instead of converting W3. Call under `torch.no_grad()`."""
         h1 = torch.addmm(self.b1, obs, self.w1.t()).tanh_()
         h2 = torch.addmm(self.b2, h1, self.w2.t()).tanh_()
-        act, heads = actor_heads_forward(h2, self.w3, self.b3, self.w4, self.b4, self.matmul_dtype)
+        act, heads = actor_heads_forward(h2, self.w3, self.b3, self.w4, self.b4, self.matmul_dtype, w3_lowp)
         return act.permute(2, 0, 1), (obs, h1, h2, heads)
 
-    def backward(self, saved: tuple, g_actions: torch.Tensor) -> dict[str, torch.Tensor]:
+    def backward(self, saved: tuple, g_actions: torch.Tensor, lowp_grad: bool = False) -> dict[str, torch.Tensor]:
         """Gradients of `sum(g_actions * actions)` wrt every parameter, by name (the hand-written
-        backward pass of `forward_train`; g_actions (B, K, A))."""
+        backward pass of `forward_train`; g_actions (B, K, A)). With `lowp_grad`, the gradient of
+        W3 stays in the reduced `matmul_dtype` that its product returns (for an optimiser step
+        that reads it so); every other gradient is float32."""
         obs, h1, h2, heads = saved
-        dh2, dw3, db3, dw4, db4 = actor_heads_backward(heads, g_actions.permute(1, 2, 0))
+        dh2, dw3, db3, dw4, db4 = actor_heads_backward(heads, g_actions.permute(1, 2, 0), lowp_grad=lowp_grad)
         g2 = torch.ops.aten.tanh_backward(dh2, h2)
         g1 = torch.ops.aten.tanh_backward(torch.mm(g2, self.w2), h1)
         return {"w1": torch.mm(g1.t(), obs), "b1": g1.sum(0), "w2": torch.mm(g2.t(), h1), "b2": g2.sum(0),
@@ -221,30 +224,37 @@ class Critic(nn.Module):
 # orientations were chosen by measurement: MKL's speed differs by 2-3x between them).
 
 
-def actor_heads_forward(h2, w3, b3, w4, b4, dtype=None):
+def actor_heads_forward(h2, w3, b3, w4, b4, dtype=None, w3_lowp=None):
     """Layers 3-4 of every head: h3_i = tanh(W3_i h2 + b3_i), mu_i = tanh(W4_i h3_i + b4_i).
     In: h2 (B, H). Out: the actions, head-major (K, A, B), and what the backward pass reads.
 
     With `dtype` bfloat16 (None: the parameters' dtype) the three layer-3 products (forward,
     dh2, dW3) take bf16 copies of W3, h2 and the layer-3 gradient and return bf16, promoted to
     float32 at once (bias, tanh and everything after stay float32). On this project's AMX CPU
-    each product ran 2-7x faster than in float32, converting W3 included (docs/performance.md)."""
+    each product ran 2-7x faster than in float32 (docs/performance.md). `w3_lowp`, W3 already
+    in `dtype` (the learner's shadow), saves converting it here."""
     K, H = b3.shape
     w3_flat = w3.reshape(K * H, -1)
     if dtype is None or dtype == w3.dtype:
         # One wide matmul for all heads (they all read h2): (K*H, H) x (H, B).
         h3 = torch.addmm(b3.reshape(K * H, 1), w3_flat, h2.t()).tanh_()
     else:
-        w3_flat, h2 = w3_flat.to(dtype), h2.to(dtype)
-        h3 = torch.add(torch.mm(w3_flat, h2.t()), b3.reshape(K * H, 1)).tanh_()  # float32
+        w3_flat = w3_flat.to(dtype) if w3_lowp is None else w3_lowp.view(K * H, -1)
+        h2 = h2.to(dtype)
+        product = torch.mm(w3_flat, h2.t())
+        if dtype == torch.bfloat16 and kernels.usable(b3, action_size=0):
+            h3 = kernels.bias_tanh_bf16(product, b3.reshape(K * H))  # one pass instead of three
+        else:
+            h3 = torch.add(product, b3.reshape(K * H, 1)).tanh_()  # float32
     h3 = h3.view(K, H, -1)
     act = torch.baddbmm(b4.unsqueeze(2), w4, h3).tanh_()  # (K, A, H) x (K, H, B)
     return act, (h2, w3_flat, w4, h3, act)  # h2, W3 in the products' dtype
 
 
-def actor_heads_backward(saved, g_act, need=(True,) * 5):
+def actor_heads_backward(saved, g_act, need=(True,) * 5, lowp_grad=False):
     """Gradients (dh2, dW3, db3, dW4, db4) of `sum(g_act * actions)` (g_act (K, A, B)), None
-    where `need` (one flag per input of `actor_heads_forward`) is False."""
+    where `need` (one flag per input of `actor_heads_forward`) is False. With `lowp_grad`, dW3
+    is left in the reduced dtype of its product (if there was one)."""
     h2, w3_flat, w4, h3, act = saved
     K, H, B = h3.shape
     g_out = torch.ops.aten.tanh_backward(g_act, act)  # (K, A, B)
@@ -260,7 +270,9 @@ def actor_heads_backward(saved, g_act, need=(True,) * 5):
     else:  # the products in the reduced dtype, promoted back at once
         g3_mm = g3.to(w3_flat.dtype)
         dh2 = torch.mm(g3_mm.t(), w3_flat).to(g3.dtype) if need[0] else None
-        dw3 = torch.mm(g3_mm, h2).to(g3.dtype).view(K, H, -1) if need[1] else None
+        dw3 = torch.mm(g3_mm, h2).view(K, H, -1) if need[1] else None
+        if dw3 is not None and not lowp_grad:
+            dw3 = dw3.to(g3.dtype)
     return dh2, dw3, db3, dw4, db4
 
 
