@@ -7,7 +7,8 @@ threads (these machines are shared and noisy, so absolute numbers from different
 comparable):
 - learner updates/s for K in {1, 18, 43} at batch 64 and 256, against the per-head-loop reference
   and against the machine's own limit (the update's FLOPs at the sustained rate of one plain
-  float32 matmul of the same total FLOPs);
+  float32 matmul of the same total FLOPs); the same with `precision="bfloat16"` (the actor's
+  layer-3 products on bf16 copies), against the same float32 limit;
 - end-to-end training steps/s at K = 1 against Stable-Baselines3's DDPG (optional extra `bench`);
 - evaluating 43 heads x 10 episodes batched against 430 sequential episodes;
 - the environment step against the raw MuJoCo physics it contains.
@@ -71,17 +72,24 @@ def run(quick: bool, skip: set[str], device: str) -> dict:
     seconds = 1.0 if quick else 3.0
     results: dict = {"machine": machine(), "targets": TARGETS}
     results["learner"] = []
-    for k in (1, 18, 43):
-        for batch in (64, 256):
-            row = learner_speed.measure(k, batch, seconds, config=AgentConfig(batch_size=batch, device=device))
-            limit = matmul_flops_per_s(row["flops_per_update"], seconds / 2) / row["flops_per_update"]
-            row = {**row, "limit_updates_per_s": limit,
-                   "fraction_of_limit": row["updates_per_s"] / limit}
-            results["learner"].append(row)
-            print(f"learner K={k:2d} batch={batch:3d}: {row['updates_per_s']:7.1f} updates/s  "
-                  f"(unfused {row['unfused_updates_per_s']:6.1f}, reference "
-                  f"{row['reference_updates_per_s']:6.1f}, limit {limit:7.1f}, "
-                  f"{100 * row['fraction_of_limit']:4.1f}% of it)", flush=True)
+    for precision in ("float32", "bfloat16"):
+        bf16 = precision == "bfloat16"
+        for k in (1, 18, 43):
+            for batch in (64, 256):
+                cfg = AgentConfig(batch_size=batch, device=device, precision=precision)
+                # The bf16 rows: the learner alone (its references are the float32 rows').
+                row = learner_speed.measure(k, batch, seconds, config=cfg, reference=not bf16,
+                                            unfused=not bf16, float32=bf16)
+                limit = matmul_flops_per_s(row["flops_per_update"], seconds / 2) / row["flops_per_update"]
+                row = {**row, "limit_updates_per_s": limit,
+                       "fraction_of_limit": row["updates_per_s"] / limit}
+                results["learner"].append(row)
+                against = (f"float32 {row['float32_updates_per_s']:6.1f}" if bf16 else
+                           f"unfused {row['unfused_updates_per_s']:6.1f}, reference "
+                           f"{row['reference_updates_per_s']:6.1f}")
+                print(f"learner {precision} K={k:2d} batch={batch:3d}: {row['updates_per_s']:7.1f} "
+                      f"updates/s  ({against}, float32 limit {limit:7.1f}, "
+                      f"{100 * row['fraction_of_limit']:4.1f}% of it)", flush=True)
     if "sb3" not in skip:
         try:
             results["train_vs_sb3"] = train_vs_sb3.measure(1000 if quick else 3000, 1 if quick else 3)

@@ -80,12 +80,15 @@ def _rate(fn, seconds: float) -> float:
 
 def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None = None, obs_dim: int = 8,
             action_dim: int = 2, config: AgentConfig | None = None, reference: bool = True,
-            rounds: int = 5, threads: int | None = None) -> dict:
+            unfused: bool = True, float32: bool = False, rounds: int = 5,
+            threads: int | None = None) -> dict:
     """Updates per second of `Learner` (and of the per-head-loop reference) at K heads.
 
     Spends about `seconds` on each learner, split into `rounds` alternating rounds. `threads`
-    sets torch's thread count (default: leave it as the caller set it; the command line uses 2). `device` overrides `config.device`; every update ends with `.item()` on
-    its metrics, so GPU timings include the synchronisation."""
+    sets torch's thread count (default: leave it as the caller set it; the command line uses 2).
+    `device` overrides `config.device`; every update ends with `.item()` on its metrics, so GPU
+    timings include the synchronisation. `unfused`: also time the learner with its critic
+    kernel switched off; `float32`: also time a float32 learner (for a reduced `precision`)."""
     if threads is not None:
         torch.set_num_threads(threads)
     cfg = config or AgentConfig(batch_size=batch)
@@ -94,11 +97,14 @@ def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None
     learner = Learner(cfg, obs_dim, action_dim, K, seed=0)
     b = _batch(K, batch, obs_dim, action_dim, cfg.device)
     fns = {"updates_per_s": lambda: learner.update(b)}
-    if kernels.available() and torch.device(cfg.device).type == "cpu":
-        def unfused():
+    if unfused and kernels.available() and torch.device(cfg.device).type == "cpu":
+        def unfused_update():
             with kernels.use_kernels(False):  # the critic's per-head part as plain torch ops
                 learner.update(b)
-        fns["unfused_updates_per_s"] = unfused
+        fns["unfused_updates_per_s"] = unfused_update
+    if float32 and cfg.precision != "float32":  # the same learner in float32, for the ratio
+        learner32 = Learner(dataclasses.replace(cfg, precision="float32"), obs_dim, action_dim, K, seed=0)
+        fns["float32_updates_per_s"] = lambda: learner32.update(b)
     if reference:
         ref = ReferenceLearner(cfg, learner.state.actor, learner.state.critic)
         fns["reference_updates_per_s"] = lambda: ref.update(b)
@@ -116,6 +122,7 @@ def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None
     if not reference:
         out["reference_updates_per_s"] = float("nan")
     out.setdefault("unfused_updates_per_s", float("nan"))
+    out.setdefault("float32_updates_per_s", float("nan"))
     out["speedup"] = out["updates_per_s"] / out["reference_updates_per_s"]
     out["flops_per_update"] = flops_per_update(K, batch, obs_dim, action_dim, cfg.actor_hidden,
                                                cfg.critic_hidden, cfg.critic_form)

@@ -30,3 +30,12 @@ def test_measure_smoke():
     torch.set_num_threads(threads)
     assert r["updates_per_s"] > 0 and r["reference_updates_per_s"] > 0
     assert r["flops_per_update"] == flops_per_update(3, 8, 8, 2, 16, 16)
+
+
+def test_measure_bfloat16_against_float32_smoke():
+    threads = torch.get_num_threads()
+    cfg = AgentConfig(actor_hidden=16, critic_hidden=16, batch_size=8, precision="bfloat16")
+    r = measure(3, batch=8, seconds=0.2, config=cfg, rounds=2, threads=1, reference=False,
+                unfused=False, float32=True)
+    torch.set_num_threads(threads)
+    assert r["precision"] == "bfloat16" and r["updates_per_s"] > 0 and r["float32_updates_per_s"] > 0

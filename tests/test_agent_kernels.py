@@ -231,3 +231,15 @@ def test_bf16_path_kernels_name_a_bad_argument():
         kernels.lerp_step(p, torch.zeros(4), 0.7)
     with pytest.raises(ValueError, match="bias must be"):
         kernels.bias_tanh_bf16(torch.zeros(3, 2, dtype=torch.bfloat16), torch.zeros(2))
+
+
+def test_tanh_grad_bf16_is_the_torch_expression():
+    g = torch.Generator().manual_seed(1)
+    grad, h = torch.randn(301, 67, generator=g), torch.tanh(torch.randn(301, 67, generator=g) * 2)
+    x, row_sum = kernels.tanh_grad_bf16(grad, h)
+    expected = torch.ops.aten.tanh_backward(grad, h)
+    assert x.dtype == torch.bfloat16 and row_sum.dtype == torch.float32
+    # bf16 rounding of the same product (torch's tanh_backward may round 1 - h^2 differently)
+    torch.testing.assert_close(x.float(), expected, rtol=2 ** -8, atol=1e-7)
+    assert (x == expected.to(torch.bfloat16)).float().mean() > 0.99
+    torch.testing.assert_close(row_sum, expected.sum(1), rtol=1e-5, atol=1e-5)

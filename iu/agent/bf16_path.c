@@ -1,6 +1,7 @@
 /* The fused elementwise passes of the bfloat16 path (AgentConfig.precision): an Adam step and a
  * soft target update that also write the bf16 copy ("shadow") of their result in the same
- * pass, and the bias + tanh of a bf16 product written as float32. Loaded by
+ * pass; the bias + tanh of a bf16 product written as float32; and the gradient through that
+ * tanh written as bf16 with its row sums. Loaded by
  * iu/agent/kernels.py, compiled as one translation unit after critic_heads.c (whose fast_tanh
  * it uses).
  *
@@ -92,6 +93,22 @@ static inline void bias_tanh_range(long lo, long hi, long cols, const uint16_t *
     }
 }
 
+static inline void tanh_grad_range(long lo, long hi, long cols, const float *restrict g,
+                                   const float *restrict h, uint16_t *restrict out,
+                                   float *restrict row_sum) {
+    for (long r = lo; r < hi; r++) {
+        const float *gr = g + r * cols, *hr = h + r * cols;
+        uint16_t *outr = out + r * cols;
+        float s = 0.0f;
+        for (long c = 0; c < cols; c++) {
+            const float x = gr[c] * (1.0f - hr[c] * hr[c]);
+            s += x;
+            outr[c] = float_to_bf16(x);
+        }
+        row_sum[r] = s;
+    }
+}
+
 /* One Adam step (`step` counts this one) of p, m, v (n floats each) from the gradient g
  * (float32) or g16 (bf16; exactly one of them is not NULL); writes bf16(p) to `shadow` where
  * it is not NULL. */
@@ -140,4 +157,13 @@ void bias_tanh_bf16(long rows, long cols, const uint16_t *x, const float *bias, 
                     int threads) {
     const int nt = threads_for(rows * cols, threads);
     SPLIT(rows, nt, bias_tanh_range(lo, hi, cols, x, bias, out))
+}
+
+/* The gradient through h = tanh(.), x = g (1 - h^2) (rows, cols), written as bfloat16 for the
+ * bf16 products that read it, with its row sums in float32 (the bias gradient): one pass where
+ * torch made three (tanh_backward, the sum, the conversion). */
+void tanh_grad_bf16(long rows, long cols, const float *g, const float *h, uint16_t *out,
+                    float *row_sum, int threads) {
+    const int nt = threads_for(rows * cols, threads);
+    SPLIT(rows, nt, tanh_grad_range(lo, hi, cols, g, h, out, row_sum))
 }

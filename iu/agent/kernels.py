@@ -101,6 +101,8 @@ def _build() -> ctypes.CDLL:
     lib.lerp_step.restype = None
     lib.bias_tanh_bf16.argtypes = [_L, _L, _P, _P, _P, _I]
     lib.bias_tanh_bf16.restype = None
+    lib.tanh_grad_bf16.argtypes = [_L, _L, _P, _P, _P, _P, _I]
+    lib.tanh_grad_bf16.restype = None
     return lib
 
 
@@ -247,3 +249,15 @@ def bias_tanh_bf16(x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     out = torch.empty(rows, cols)
     _lib.bias_tanh_bf16(rows, cols, x.data_ptr(), bias.data_ptr(), out.data_ptr(), torch.get_num_threads())
     return out
+
+
+def tanh_grad_bf16(g: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """For g, h (rows, cols) float32 with h = tanh(x): (`(g * (1 - h^2)).to(bfloat16)`, its row
+    sums in float32), in one pass."""
+    rows, cols = g.shape
+    _flat(g, torch.float32, rows * cols, "g")
+    _flat(h, torch.float32, rows * cols, "h")
+    out, row_sum = torch.empty(rows, cols, dtype=torch.bfloat16), torch.empty(rows)
+    _lib.tanh_grad_bf16(rows, cols, g.data_ptr(), h.data_ptr(), out.data_ptr(), row_sum.data_ptr(),
+                        torch.get_num_threads())
+    return out, row_sum

@@ -261,18 +261,28 @@ def actor_heads_backward(saved, g_act, need=(True,) * 5, lowp_grad=False):
     dw4 = torch.bmm(g_out, h3.transpose(1, 2)) if need[3] else None
     db4 = g_out.sum(2) if need[4] else None
     g3 = torch.bmm(w4.transpose(1, 2), g_out)  # (K, H, B)
-    torch.ops.aten.tanh_backward.grad_input(g3, h3, grad_input=g3)
-    g3 = g3.view(K * H, B)
-    db3 = g3.sum(1).view(K, H) if need[2] else None
     if w3_flat.dtype == g3.dtype:
+        torch.ops.aten.tanh_backward.grad_input(g3, h3, grad_input=g3)
+        g3 = g3.view(K * H, B)
+        db3 = g3.sum(1).view(K, H) if need[2] else None
         dh2 = torch.mm(g3.t(), w3_flat) if need[0] else None
         dw3 = torch.mm(g3, h2).view(K, H, -1) if need[1] else None
-    else:  # the products in the reduced dtype, promoted back at once
+        return dh2, dw3, db3, dw4, db4
+    # The products in the reduced dtype, dh2 promoted back at once (dW3 too unless lowp_grad).
+    if w3_flat.dtype == torch.bfloat16 and kernels.usable(g3, h3, action_size=0):
+        # The tanh gradient, its bf16 copy and the bias gradient in one pass.
+        g3_mm, db3 = kernels.tanh_grad_bf16(g3.view(K * H, B), h3.view(K * H, B))
+        db3 = db3.view(K, H)
+    else:
+        torch.ops.aten.tanh_backward.grad_input(g3, h3, grad_input=g3)
+        g3 = g3.view(K * H, B)
+        db3 = g3.sum(1).view(K, H)
         g3_mm = g3.to(w3_flat.dtype)
-        dh2 = torch.mm(g3_mm.t(), w3_flat).to(g3.dtype) if need[0] else None
-        dw3 = torch.mm(g3_mm, h2).view(K, H, -1) if need[1] else None
-        if dw3 is not None and not lowp_grad:
-            dw3 = dw3.to(g3.dtype)
+    db3 = db3 if need[2] else None
+    dh2 = torch.mm(g3_mm.t(), w3_flat).to(g3.dtype) if need[0] else None
+    dw3 = torch.mm(g3_mm, h2).view(K, H, -1) if need[1] else None
+    if dw3 is not None and not lowp_grad:
+        dw3 = dw3.to(g3.dtype)
     return dh2, dw3, db3, dw4, db4
 
 
