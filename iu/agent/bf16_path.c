@@ -12,7 +12,7 @@
  * reads the gradient in bf16 (the product that makes it returns bf16), so it is never promoted.
  *
  * Adam is torch's (torch.optim.Adam, weight decay added to the gradient, no amsgrad):
- *   g += wd p;  m = b1 m + (1 - b1) g;  v = b2 v + (1 - b2) g^2;
+ *   g += wd p;  m = m + (1 - b1) (g - m) (torch's lerp);  v = b2 v + (1 - b2) g^2;
  *   p -= (lr / (1 - b1^t)) m / (sqrt(v) / sqrt(1 - b2^t) + eps)
  * The soft update is torch.lerp's: t += tau (p - t) (tau < 0.5).
  * float -> bf16 rounds to nearest even, as torch's conversion does (NaN stays a NaN).
@@ -68,7 +68,7 @@ static int threads_for(long n, int threads) {
  * pointer inside the loop costs vectorisation). */
 static inline __attribute__((always_inline)) void adam_range(
     long lo, long hi, float *restrict p, const float *restrict g, const uint16_t *restrict g16,
-    float *restrict m, float *restrict v, float step_size, float bc2_sqrt, float b1, float b2,
+    float *restrict m, float *restrict v, float step_size, float bc2_sqrt, float b2,
     float c1, float c2, float e, float wd, uint16_t *restrict shadow) {
     for (long i = lo; i < hi; i++) {
         float gi = g16 ? bf16_to_float(g16[i]) : g[i];
@@ -119,11 +119,11 @@ void adam_step(long n, float *p, const float *g, const uint16_t *g16, float *m, 
     const double bias_correction2 = 1.0 - pow(beta2, step);
     const float step_size = (float)(lr / bias_correction1);
     const float bc2_sqrt = (float)sqrt(bias_correction2);
-    const float b1 = (float)beta1, b2 = (float)beta2, c1 = (float)(1.0 - beta1),
+    const float b2 = (float)beta2, c1 = (float)(1.0 - beta1),
                 c2 = (float)(1.0 - beta2), e = (float)eps, wd = (float)weight_decay;
     const int nt = threads_for(n, threads);
 #define ADAM(G, G16, SHADOW) \
-    SPLIT(n, nt, adam_range(lo, hi, p, G, G16, m, v, step_size, bc2_sqrt, b1, b2, c1, c2, e, wd, SHADOW))
+    SPLIT(n, nt, adam_range(lo, hi, p, G, G16, m, v, step_size, bc2_sqrt, b2, c1, c2, e, wd, SHADOW))
     if (g16 && shadow) ADAM(NULL, g16, shadow)
     else if (g16) ADAM(NULL, g16, NULL)
     else if (shadow) ADAM(g, NULL, shadow)

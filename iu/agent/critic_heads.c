@@ -16,6 +16,11 @@
  * runtime: one thread pool, no second set of spinning threads. The outputs that sum over heads
  * (dz_t, and da for a shared action) get one accumulator per thread, summed by the caller.
  */
+#include <stddef.h>
+#ifdef _OPENMP
+#include <omp.h>
+#endif
+
 static int thread_index(void) {
 #ifdef _OPENMP
     return omp_get_thread_num();
@@ -23,10 +28,6 @@ static int thread_index(void) {
     return 0;
 #endif
 }
-#include <stddef.h>
-#ifdef _OPENMP
-#include <omp.h>
-#endif
 
 #define CHUNK 256 /* batch columns per inner pass: the scratch rows stay in L1 */
 
