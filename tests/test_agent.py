@@ -235,14 +235,19 @@ def _small_config(**kw):
 
 
 @pytest.mark.parametrize("K,form", [(1, "preactivation"), (5, "preactivation"), (5, "additive"), (18, "preactivation")])
-def test_update_matches_reference_update(K, form):
-    """Same init, same batches: the learner and the per-head-loop, plain-Adam reference agree."""
+@pytest.mark.parametrize("kernel", [True, False])
+def test_update_matches_reference_update(K, form, kernel):
+    """Same init, same batches: the learner and the per-head-loop, plain-Adam reference agree,
+    with the C kernels and on the torch path (as without a compiler: there the critic's
+    gradients come from torch ops, one of them a strided view, and Adam is torch's)."""
     cfg = _small_config(critic_form=form, tau=0.05)
-    learner = Learner(cfg, OBS, ACT, K, seed=3)
+    with kernels.use_kernels(kernel):
+        learner = Learner(cfg, OBS, ACT, K, seed=3)
     ref = ReferenceLearner(cfg, learner.state.actor, learner.state.critic)
     for step in range(4):
         batch = _batch(16, K, seed=step, terminal_every=5)
-        m = learner.update(batch)
+        with kernels.use_kernels(kernel):
+            m = learner.update(batch)
         mr = ref.update(batch)
         assert m["critic_loss"] == pytest.approx(mr["critic_loss"], rel=1e-5)
         assert m["actor_loss"] == pytest.approx(mr["actor_loss"], rel=1e-5, abs=1e-7)
@@ -400,16 +405,16 @@ def test_bfloat16_shadows_track_the_weights_and_resume():
 def test_bfloat16_shadowed_step_matches_the_converting_step():
     """The learner's bf16 path (shadows, the kernel's Adam reading the bf16 gradient) against
     the same networks stepped the plain way (W3 converted at each call, the gradient promoted,
-    torch's Adam and lerp): the same update within float rounding."""
+    torch's fused Adam and lerp): the same update within float rounding."""
     if not kernels.available():
         pytest.skip("no C compiler")
     cfg = _small_config(precision="bfloat16", tau=0.05)
     learner = Learner(cfg, OBS, ACT, 3, seed=1)
     plain = copy.deepcopy(learner)
     plain._w3_shadow = plain._target_w3_shadow = None  # as without the kernels
-    plain._actor_step = AdamStepper(plain.state.actor_opt, plain.state.actor)
-    plain._targets = [*plain.state.target_actor.parameters(), *plain.state.target_critic.parameters()]
-    plain._onlines = [*plain.state.actor.parameters(), *plain.state.critic.parameters()]
+    st = plain.state
+    plain._actor_step = AdamStepper(st.actor_opt, st.actor, target=st.target_actor, tau=0.05, kernel=False)
+    plain._critic_step = AdamStepper(st.critic_opt, st.critic, target=st.target_critic, tau=0.05, kernel=False)
     for i in range(5):
         m, m_plain = learner.update(_batch(16, 3, seed=i)), plain.update(_batch(16, 3, seed=i))
         assert m == pytest.approx(m_plain, rel=1e-4, abs=1e-6)
@@ -460,34 +465,81 @@ def test_config_defaults_are_lillicrap():
     assert c.precision == "float32" and c.device == "cpu" and c.updates_per_step == 1
 
 
-def test_adam_step_equals_torch_adam():
-    """The learner's direct fused-Adam call gives exactly torch.optim.Adam's step, with two
-    parameter groups (weight decay on one), over several steps, and the same state_dict."""
-    from iu.agent.learner import AdamStepper
+@pytest.mark.parametrize("kernel", [False, True])
+def test_adam_step_equals_torch_adam(kernel):
+    """The learner's Adam step with its soft update gives torch.optim.Adam's step followed by
+    `lerp_` of the target, with two parameter groups (weight decay on one), over several steps
+    and a restored checkpoint, and the same state_dict: exactly on the torch path (one fused
+    call per group), within float rounding in the C kernel's single pass."""
+    if kernel and not kernels.available():
+        pytest.skip("no C compiler")
 
     def make():
         g = _gen(4)
-        params = [torch.randn(5, 3, generator=g).requires_grad_(), torch.randn(3, generator=g).requires_grad_()]
-        opt = torch.optim.Adam([{"params": params[:1], "weight_decay": 1e-2},
-                                {"params": params[1:], "weight_decay": 0.0}], lr=1e-2, fused=True)
-        return params, opt
+        net = torch.nn.Linear(3, 70_001 if kernel else 5)  # large enough for two threads' shares
+        with torch.no_grad():
+            for p in net.parameters():
+                p.copy_(torch.randn(p.shape, generator=g))
+        target = copy.deepcopy(net)
+        opt = torch.optim.Adam([{"params": [net.weight], "weight_decay": 1e-2},
+                                {"params": [net.bias], "weight_decay": 0.0}], lr=1e-2, fused=True)
+        return net, target, opt
 
-    (pa, oa), (pb, ob) = make(), make()
-    stepper = AdamStepper(ob)
+    (na, ta, oa), (nb, tb, ob) = make(), make()
+    stepper = AdamStepper(ob, nb, target=tb, tau=0.1, kernel=kernel)
     g = _gen(5)
     for i in range(6):
         if i == 3:  # a checkpoint restored into the optimiser: new state tensors
             ob.load_state_dict(copy.deepcopy(ob.state_dict()))
             stepper.reset()
-        grads = [torch.randn(p.shape, generator=g) for p in pa]
-        for p, q, gr in zip(pa, pb, grads):
-            p.grad, q.grad = gr.clone(), gr.clone()
+        grads = {n: torch.randn(p.shape, generator=g) for n, p in na.named_parameters()}
+        for n, p in na.named_parameters():
+            p.grad = grads[n].clone()
         oa.step()
-        stepper.step()
-    assert stepper._plan  # the fast path was taken
-    for p, q in zip(pa, pb):
-        assert torch.equal(p, q)
+        with torch.no_grad():
+            for t, p in zip(ta.parameters(), na.parameters()):
+                t.lerp_(p, 0.1)
+        stepper.step({n: gr.clone() for n, gr in grads.items()})
+    assert stepper._plan and stepper._plan[0] == ("kernel" if kernel else "torch")  # the fast path
+    close = torch.equal if not kernel else (lambda x, y: torch.allclose(x, y, rtol=1e-5, atol=1e-6))
+    for p, q in [*zip(na.parameters(), nb.parameters()), *zip(ta.parameters(), tb.parameters())]:
+        assert close(p, q)
     sa, sb = oa.state_dict()["state"], ob.state_dict()["state"]
     for i in sa:
         for key in sa[i]:
-            assert torch.equal(sa[i][key], sb[i][key]), key
+            assert close(sa[i][key], sb[i][key]), key
+
+
+def test_fused_adam_takes_strided_gradients():
+    """The critic's torch path returns some gradients as strided views (dU); the C optimiser
+    step takes them (as torch's fused Adam does): the same update as torch's step."""
+    if not kernels.available():
+        pytest.skip("no C compiler")
+    a = Learner(_small_config(), OBS, ACT, 3, seed=2)
+    b = copy.deepcopy(a)
+    st = b.state
+    b._actor_step = AdamStepper(st.actor_opt, st.actor, target=st.target_actor, tau=a.config.tau, kernel=False)
+    b._critic_step = AdamStepper(st.critic_opt, st.critic, target=st.target_critic, tau=a.config.tau, kernel=False)
+    for i in range(2):  # Adam's state, then the steppers' plans (made once, here with the kernel)
+        assert a.update(_batch(8, 3, seed=i)) == b.update(_batch(8, 3, seed=i))
+    with kernels.use_kernels(False):  # the critic's torch path in both
+        for i in range(2, 6):
+            assert a.update(_batch(8, 3, seed=i)) == pytest.approx(b.update(_batch(8, 3, seed=i)), rel=1e-3)
+    assert a._critic_step._plan[0] == "kernel" and b._critic_step._plan[0] == "torch"
+    # Adam turns ulp-sized differences in tiny gradients into up to lr-sized steps (lr 1e-3, 1e-4):
+    # a misread strided gradient would move whole tensors by ~lr per step.
+    for net in ("actor", "critic", "target_actor", "target_critic"):
+        assert _max_diff(getattr(a.state, net).parameters(), getattr(b.state, net).parameters()) < 2e-4
+
+
+def test_adam_stepper_copies_do_not_share_the_kernel_plan():
+    """A deep copy of a learner steps its own tensors: the kernel's plan, which holds pointers
+    to the original's, is rebuilt in the copy."""
+    a = Learner(_small_config(), OBS, ACT, 3, seed=0)
+    for i in range(3):
+        a.update(_batch(8, 3, seed=i))
+    b = copy.deepcopy(a)
+    before = [p.detach().clone() for p in a.state.actor.parameters()]
+    b.update(_batch(8, 3, seed=9))
+    assert _max_diff(a.state.actor.parameters(), before) == 0.0
+    assert _max_diff(b.state.actor.parameters(), before) > 0.0

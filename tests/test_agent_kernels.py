@@ -1,5 +1,5 @@
 """The fused C kernels against the torch operations they replace: the critic's per-head part,
-and the bfloat16 path's Adam step, soft update and bias + tanh."""
+the optimiser's Adam step with the soft update, and the bfloat16 path's passes."""
 
 import subprocess
 import sys
@@ -161,50 +161,50 @@ def test_kernel_builds_the_source_read_at_import(tmp_path):
     assert [p.suffix for p in (tmp_path / "cache").iterdir()] == [".so"]  # no build leftovers
 
 
-# ---------------------------------------------------------------- the bfloat16 path (bf16_path.c)
+# ---------------------------------------------------------------- fused_passes.c
 
 
 @pytest.mark.parametrize("threads", [1, 2])
 @pytest.mark.parametrize("grad_dtype", [torch.float32, torch.bfloat16])
-@pytest.mark.parametrize("weight_decay", [0.0, 1e-2])
-@pytest.mark.parametrize("n", [1, 37, 70_001])  # 70_001: split over two threads, odd tail
-def test_adam_step_is_torch_adam(threads, grad_dtype, weight_decay, n):
-    """Six steps of the kernel against torch's fused Adam from the same state (a bf16 gradient
-    promoted for torch): equal within a float ulp or two, the shadow exactly bf16(param)."""
+@pytest.mark.parametrize("sizes", [(1,), (37, 70_001, 5)])  # 70_001: the threads' shares split tensors
+def test_fused_adam_is_torch_adam_then_lerp(threads, grad_dtype, sizes):
+    """Six steps of the kernel against torch's fused Adam (a bf16 gradient promoted for torch;
+    weight decay on every other tensor) and `lerp_` of the targets: Adam equal within a float
+    ulp or two, the target exactly `lerp_` of the kernel's own parameters, the shadows exactly
+    bf16 of parameter and target."""
     torch.set_num_threads(threads)
-    g = torch.Generator().manual_seed(n)
-    p = torch.randn(n, generator=g)
-    ref = p.clone()
-    opt = torch.optim.Adam([ref], lr=3e-3, betas=(0.8, 0.99), eps=1e-6, weight_decay=weight_decay,
-                           fused=True)
-    m, v = torch.zeros(n), torch.zeros(n)
-    shadow = torch.empty(n, dtype=torch.bfloat16)
+    g = torch.Generator().manual_seed(sum(sizes))
+    n = len(sizes)
+    params = [torch.randn(size, generator=g) for size in sizes]
+    targets = [torch.randn(size, generator=g) for size in sizes]
+    refs = [p.clone() for p in params]
+    wds = [1e-2 if j % 2 == 0 else 0.0 for j in range(n)]
+    opt = torch.optim.Adam([{"params": [r], "weight_decay": wd} for r, wd in zip(refs, wds)], lr=3e-3,
+                           betas=(0.8, 0.99), eps=1e-6, fused=True)
+    ms, vs = [torch.zeros(size) for size in sizes], [torch.zeros(size) for size in sizes]
+    lowp = grad_dtype == torch.bfloat16
+    shadows = [torch.empty(size, dtype=torch.bfloat16) if lowp else None for size in sizes]
+    t_shadows = [torch.empty(size, dtype=torch.bfloat16) if lowp else None for size in sizes]
+    fused = kernels.FusedAdam(params, ms, vs, lrs=[3e-3] * n, weight_decays=wds, beta1=0.8, beta2=0.99,
+                              eps=1e-6, shadows=shadows, targets=targets, tau=0.05, target_shadows=t_shadows)
     for step in range(1, 7):
-        grad = torch.randn(n, generator=g).to(grad_dtype)
-        ref.grad = grad.float()
+        grads = [torch.randn(size, generator=g).to(grad_dtype) for size in sizes]
+        for r, gr in zip(refs, grads):
+            r.grad = gr.float()
         opt.step()
-        kernels.adam_step(p, grad, m, v, lr=3e-3, beta1=0.8, beta2=0.99, eps=1e-6,
-                          weight_decay=weight_decay, step=step, shadow=shadow)
-    state = opt.state[ref]
-    torch.testing.assert_close(p, ref, rtol=0, atol=1e-6)
-    torch.testing.assert_close(m, state["exp_avg"], rtol=1e-6, atol=1e-7)
-    torch.testing.assert_close(v, state["exp_avg_sq"], rtol=1e-6, atol=1e-9)
-    assert torch.equal(shadow, p.to(torch.bfloat16))
-    assert not torch.equal(p, p.to(torch.bfloat16).float())  # the master weights stay float32
-
-
-@pytest.mark.parametrize("threads", [1, 2])
-def test_lerp_step_is_torch_lerp(threads):
-    torch.set_num_threads(threads)
-    g = torch.Generator().manual_seed(0)
-    target, online = torch.randn(70_001, generator=g), torch.randn(70_001, generator=g)
-    expected = target.clone().lerp_(online, 0.005)
-    shadow = torch.empty(70_001, dtype=torch.bfloat16)
-    kernels.lerp_step(target, online, 0.005, shadow)
-    assert torch.equal(target, expected)  # bitwise: the same single rounding
-    assert torch.equal(shadow, target.to(torch.bfloat16))
-    kernels.lerp_step(target, online, 0.005)  # no shadow
-    assert torch.equal(target, expected.lerp_(online, 0.005))
+        targets_before, params_before = [t.clone() for t in targets], [p.clone() for p in params]
+        fused.step(grads, [float(step)] * n)
+        for t, t0, p, p0 in zip(targets, targets_before, params, params_before):
+            assert not torch.equal(p, p0)
+            assert torch.equal(t, t0.lerp(p, 0.05))  # bitwise: the soft update of the new p
+    for j in range(n):
+        state = opt.state[refs[j]]
+        torch.testing.assert_close(params[j], refs[j], rtol=0, atol=1e-6)
+        torch.testing.assert_close(ms[j], state["exp_avg"], rtol=1e-6, atol=1e-7)
+        torch.testing.assert_close(vs[j], state["exp_avg_sq"], rtol=1e-6, atol=1e-9)
+        if lowp:
+            assert torch.equal(shadows[j], params[j].to(torch.bfloat16))
+            assert torch.equal(t_shadows[j], targets[j].to(torch.bfloat16))
 
 
 def test_bias_tanh_bf16_is_the_torch_expression():
@@ -216,19 +216,24 @@ def test_bias_tanh_bf16_is_the_torch_expression():
     torch.testing.assert_close(out, torch.tanh(x.float() + bias[:, None]), rtol=0, atol=5e-7)
 
 
-def test_bf16_path_kernels_name_a_bad_argument():
+def test_fused_kernels_name_a_bad_argument():
     p, m, v = torch.zeros(4), torch.zeros(4), torch.zeros(4)
-    adam = dict(lr=1e-3, beta1=0.9, beta2=0.999, eps=1e-8, weight_decay=0.0, step=1)
-    with pytest.raises(ValueError, match="grad must be"):
-        kernels.adam_step(p, torch.zeros(5), m, v, **adam)  # wrong size
-    with pytest.raises(ValueError, match="exp_avg_sq must be"):
-        kernels.adam_step(p, torch.zeros(4), m, torch.zeros(4, dtype=torch.float64), **adam)
-    with pytest.raises(ValueError, match="shadow must be"):
-        kernels.adam_step(p, torch.zeros(4), m, v, **adam, shadow=torch.zeros(4))  # not bf16
-    with pytest.raises(ValueError, match="online must be"):
-        kernels.lerp_step(p, torch.zeros(8)[::2], 0.01)  # not contiguous
+    adam = dict(lrs=[1e-3], weight_decays=[0.0], beta1=0.9, beta2=0.999, eps=1e-8)
+    with pytest.raises(ValueError, match="exp_avg_sqs"):
+        kernels.FusedAdam([p], [m], [torch.zeros(4, dtype=torch.float64)], **adam)
+    with pytest.raises(ValueError, match="shadows"):
+        kernels.FusedAdam([p], [m], [v], **adam, shadows=[torch.zeros(4)])  # not bf16
+    with pytest.raises(ValueError, match="targets"):
+        kernels.FusedAdam([p], [m], [v], **adam, targets=[torch.zeros(8)[::2]])  # not contiguous
     with pytest.raises(ValueError, match="tau"):
-        kernels.lerp_step(p, torch.zeros(4), 0.7)
+        kernels.FusedAdam([p], [m], [v], **adam, targets=[torch.zeros(4)], tau=0.7)
+    with pytest.raises(ValueError, match="one of lrs per parameter"):
+        kernels.FusedAdam([p], [m], [v], **{**adam, "lrs": []})
+    fused = kernels.FusedAdam([p], [m], [v], **adam)
+    with pytest.raises(ValueError, match="grads"):
+        fused.step([torch.zeros(5)], [1.0])  # wrong size
+    with pytest.raises(ValueError, match="grads"):
+        fused.step([torch.zeros(4, dtype=torch.bfloat16)], [1.0])  # bf16 only with a shadow
     with pytest.raises(ValueError, match="bias must be"):
         kernels.bias_tanh_bf16(torch.zeros(3, 2, dtype=torch.bfloat16), torch.zeros(2))
 

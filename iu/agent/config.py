@@ -70,7 +70,7 @@ class AgentConfig:
     """"float32" (default) or "bfloat16": the actor's per-head layer-3 products (the update's
     largest matmuls: forward, input and weight gradients, online and target actor) run on bf16
     copies of their inputs (AMX where the CPU has it); on the CPU the bf16 copies of W3 are
-    kept by the Adam step and the soft update themselves, and W3's gradient stays bf16.
+    kept by the Adam step and the soft update (one pass), and W3's gradient stays bf16.
     Parameters, optimiser state, the other gradients and activations, the critic (Q itself)
     and the losses stay float32. Faster from about K = 18 heads, slower at K = 1
     (docs/performance.md)."""

@@ -1,5 +1,6 @@
 """The fused CPU kernels, compiled on first use: the critic's per-head part (`critic_heads.c`)
-and the fused passes of the bfloat16 path (`bf16_path.c`, see its header).
+and the fused elementwise passes (`fused_passes.c`: the optimiser step with the soft update, and
+two passes of the bfloat16 path; see its header).
 
 Why the critic kernel: at K = 43 the critic's per-head tensors (K, 400, B) do not fit in the L2 cache, and the
 plain torch path makes about ten passes over them per update (the addmm of the action, the
@@ -30,8 +31,8 @@ from pathlib import Path
 
 import torch
 
-# Compiled as one translation unit, in this order (bf16_path.c uses critic_heads.c's tanh).
-SOURCES = (Path(__file__).with_name("critic_heads.c"), Path(__file__).with_name("bf16_path.c"))
+# Compiled as one translation unit, in this order (fused_passes.c uses critic_heads.c's tanh).
+SOURCES = (Path(__file__).with_name("critic_heads.c"), Path(__file__).with_name("fused_passes.c"))
 # Read once, at import: a process compiles the sources its own wrappers below were written for,
 # even if the files on disk change while it runs (an upgrade under a running sweep once loaded a
 # kernel with two more arguments than these wrappers pass; libgomp then aborted the workers).
@@ -95,10 +96,8 @@ def _build() -> ctypes.CDLL:
                                           _P, _P, _P, _P, _P, _I]
     lib.critic_heads_backward.restype = _I
     _D, _L = ctypes.c_double, ctypes.c_long
-    lib.adam_step.argtypes = [_L, _P, _P, _P, _P, _P, _D, _D, _D, _D, _D, _D, _P, _I]
-    lib.adam_step.restype = None
-    lib.lerp_step.argtypes = [_L, _P, _P, _D, _P, _I]
-    lib.lerp_step.restype = None
+    lib.adam_soft_update.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _P, _D, _D, _D, _P, _P, _D, _P, _I]
+    lib.adam_soft_update.restype = None
     lib.bias_tanh_bf16.argtypes = [_L, _L, _P, _P, _P, _I]
     lib.bias_tanh_bf16.restype = None
     lib.tanh_grad_bf16.argtypes = [_L, _L, _P, _P, _P, _P, _I]
@@ -206,38 +205,75 @@ def _flat(t: torch.Tensor, dtype: torch.dtype, n: int, name: str) -> None:
                          f"got {t.dtype} {tuple(t.shape)} on {t.device}")
 
 
-def adam_step(param: torch.Tensor, grad: torch.Tensor, exp_avg: torch.Tensor, exp_avg_sq: torch.Tensor,
-              *, lr: float, beta1: float, beta2: float, eps: float, weight_decay: float, step: float,
-              shadow: torch.Tensor | None = None) -> None:
-    """One step of torch's Adam on `param` in place (`step` counts this step; `grad` float32 or
-    bfloat16), writing bfloat16(param) to `shadow` in the same pass where given."""
-    n = param.numel()
-    _flat(param, torch.float32, n, "param")
-    if grad.dtype != torch.bfloat16:
-        _flat(grad, torch.float32, n, "grad")
-    else:
-        _flat(grad, torch.bfloat16, n, "grad")
-    _flat(exp_avg, torch.float32, n, "exp_avg")
-    _flat(exp_avg_sq, torch.float32, n, "exp_avg_sq")
-    if shadow is not None:
-        _flat(shadow, torch.bfloat16, n, "shadow")
-    g32, g16 = (grad, None) if grad.dtype == torch.float32 else (None, grad)
-    _lib.adam_step(n, param.data_ptr(), _ptr(g32), _ptr(g16), exp_avg.data_ptr(), exp_avg_sq.data_ptr(),
-                   lr, beta1, beta2, eps, weight_decay, step, _ptr(shadow), torch.get_num_threads())
+def _pointers(tensors) -> ctypes.Array | None:
+    """A C array of the tensors' data pointers (NULL for None); None if all are None."""
+    if all(t is None for t in tensors):
+        return None
+    return (_P * len(tensors))(*(None if t is None else t.data_ptr() for t in tensors))
 
 
-def lerp_step(target: torch.Tensor, online: torch.Tensor, tau: float,
-              shadow: torch.Tensor | None = None) -> None:
-    """`target.lerp_(online, tau)` (tau < 0.5) in place, writing bfloat16(target) to `shadow` in
-    the same pass where given."""
-    n = target.numel()
-    _flat(target, torch.float32, n, "target")
-    _flat(online, torch.float32, n, "online")
-    if not 0.0 <= tau < 0.5:
-        raise ValueError(f"tau must be in [0, 0.5), got {tau}")
-    if shadow is not None:
-        _flat(shadow, torch.bfloat16, n, "shadow")
-    _lib.lerp_step(n, target.data_ptr(), online.data_ptr(), tau, _ptr(shadow), torch.get_num_threads())
+class FusedAdam:
+    """One Adam step (torch's formula) over a fixed list of float32 CPU parameters per C call,
+    optionally with the soft target update of each in the same pass, and bfloat16 shadows (copies
+    of a parameter or of its target, written in the same pass).
+
+    The tensors given here (parameters, moments, targets, shadows) are held and addressed by
+    pointer at every step: they must keep their storage (in-place updates and `copy_` are
+    fine; replacing an optimiser's state tensors, as `load_state_dict` does, needs a new
+    FusedAdam). Gradients come with each step and may be bfloat16 where the parameter has a
+    shadow."""
+
+    def __init__(self, params, exp_avgs, exp_avg_sqs, *, lrs, weight_decays, beta1: float, beta2: float,
+                 eps: float, shadows=None, targets=None, tau: float = 0.0, target_shadows=None):
+        n = len(params)
+        shadows = list(shadows) if shadows is not None else [None] * n
+        target_shadows = list(target_shadows) if target_shadows is not None else [None] * n
+        lists = {"exp_avgs": exp_avgs, "exp_avg_sqs": exp_avg_sqs, "lrs": lrs, "weight_decays": weight_decays,
+                 "shadows": shadows, "target_shadows": target_shadows}
+        if targets is not None:
+            lists["targets"] = targets
+        for name, values in lists.items():
+            if len(values) != n:
+                raise ValueError(f"FusedAdam needs one of {name} per parameter ({n}), got {len(values)}")
+        if targets is not None and not 0.0 <= tau < 0.5:
+            raise ValueError(f"tau must be in [0, 0.5), got {tau}")
+        if targets is None and any(t is not None for t in target_shadows):
+            raise ValueError("FusedAdam target_shadows need targets")
+        for j, p in enumerate(params):
+            size = p.numel()
+            _flat(p, torch.float32, size, f"params[{j}]")
+            _flat(exp_avgs[j], torch.float32, size, f"exp_avgs[{j}]")
+            _flat(exp_avg_sqs[j], torch.float32, size, f"exp_avg_sqs[{j}]")
+            if targets is not None:
+                _flat(targets[j], torch.float32, size, f"targets[{j}]")
+            for name, sh in (("shadows", shadows[j]), ("target_shadows", target_shadows[j])):
+                if sh is not None:
+                    _flat(sh, torch.bfloat16, size, f"{name}[{j}]")
+        self._keep = (list(params), list(exp_avgs), list(exp_avg_sqs), targets, shadows, target_shadows)
+        self.sizes = [p.numel() for p in params]
+        self.shadowed = [sh is not None for sh in shadows]
+        self._c = dict(
+            count=n, sizes=(ctypes.c_long * n)(*self.sizes), p=_pointers(params), m=_pointers(exp_avgs),
+            v=_pointers(exp_avg_sqs), lr=(ctypes.c_double * n)(*map(float, lrs)),
+            wd=(ctypes.c_double * n)(*map(float, weight_decays)), shadow=_pointers(shadows),
+            t=None if targets is None else _pointers(targets), t_shadow=_pointers(target_shadows))
+        self.beta1, self.beta2, self.eps, self.tau = float(beta1), float(beta2), float(eps), float(tau)
+
+    def step(self, grads, steps) -> None:
+        """One step from `grads` (one per parameter, float32, or bfloat16 where the parameter has
+        a shadow), `steps` the step counts including this one."""
+        c = self._c
+        g32, g16 = [], []
+        for j, (g, size) in enumerate(zip(grads, self.sizes)):
+            g = g.contiguous()  # a strided view (the torch path's dU) is copied once
+            bf16 = g.dtype == torch.bfloat16 and self.shadowed[j]
+            _flat(g, torch.bfloat16 if bf16 else torch.float32, size, f"grads[{j}]")
+            g32.append(None if bf16 else g)
+            g16.append(g if bf16 else None)
+        _lib.adam_soft_update(c["count"], c["sizes"], c["p"], _pointers(g32), _pointers(g16), c["m"], c["v"],
+                              (ctypes.c_double * c["count"])(*steps), c["lr"], c["wd"], self.beta1,
+                              self.beta2, self.eps, c["shadow"], c["t"], self.tau, c["t_shadow"],
+                              torch.get_num_threads())
 
 
 def bias_tanh_bf16(x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:

@@ -66,101 +66,142 @@ def _adam(params, lr: float, **kw) -> torch.optim.Adam:
 
 
 class AdamStepper:
-    """`opt.step()` for a fused Adam with less Python per update.
+    """`opt.step()` for a fused Adam with less Python per update, and, given the target network
+    and tau, the soft target update of its parameters in the same pass.
 
-    The step is the one fused kernel call per parameter group that `Adam.step` makes, on the
-    optimiser's own state tensors (so its state_dict and checkpoints are unchanged; the tests
-    hold the two exactly equal), with the argument lists built once instead of at every step:
-    about 0.3 ms an update, 10% at K = 1. Where the fast path does not apply (no state yet, a
-    non-fused Adam, amsgrad and the like) it calls `opt.step()`. Call `reset()` after
-    `opt.load_state_dict`, which replaces the state tensors.
+    On float32 CPU parameters with the C kernels, one `kernels.FusedAdam` call steps every
+    parameter group and updates the targets (torch's Adam and lerp within float rounding; the
+    tests compare them); elsewhere (a GPU, no compiler, `kernel=False`) it is the one fused
+    torch call per parameter group that `Adam.step` makes, then `_foreach_lerp_` (exactly
+    torch's step). Either runs on the optimiser's own state tensors, so its state_dict and
+    checkpoints are unchanged, with the argument lists built once instead of at every step.
+    Until Adam's state exists (the first step) and for Adams the fast paths do not cover
+    (amsgrad and the like) it calls `opt.step()`. Call `reset()` after `opt.load_state_dict`,
+    which replaces the state tensors.
 
-    `shadows` maps parameter names to bfloat16 tensors of the same shape that the step keeps
-    equal to bfloat16(parameter): those parameters take their step in `kernels.adam_step`, which
-    writes the copy in the same pass and reads a bfloat16 gradient as it comes (the same Adam,
-    within float rounding; the tests compare them)."""
+    `shadows` / `target_shadows` map parameter names to bfloat16 tensors of the same shape that
+    the step keeps equal to bfloat16(parameter) / bfloat16(its target), written in the same
+    pass (they need the C kernels); a shadowed parameter's gradient may come as bfloat16."""
 
-    def __init__(self, opt: torch.optim.Adam, module: torch.nn.Module | None = None,
-                 shadows: dict[str, torch.Tensor] | None = None):
+    def __init__(self, opt: torch.optim.Adam, module: torch.nn.Module | None = None, *,
+                 target: torch.nn.Module | None = None, tau: float = 0.0,
+                 shadows: dict[str, torch.Tensor] | None = None,
+                 target_shadows: dict[str, torch.Tensor] | None = None, kernel: bool = True):
         self.opt = opt
         self.params = [p for g in opt.param_groups for p in g["params"]]
         # The parameters' names in `module`, for `step(grads)` with gradients by name.
         names = {id(p): n for n, p in module.named_parameters()} if module is not None else {}
         self.names = [names.get(id(p)) for p in self.params]
+        self.targets = None
+        if target is not None:
+            by_name = dict(target.named_parameters())
+            self.targets = [by_name[n] for n in self.names]
+        self.tau = float(tau)
         self.shadows = dict(shadows or {})
-        unknown = set(self.shadows) - set(self.names)
+        self.target_shadows = dict(target_shadows or {})
+        unknown = (set(self.shadows) | set(self.target_shadows)) - set(self.names)
         if unknown:
             raise ValueError(f"AdamStepper shadows name no parameter of the module: {sorted(unknown)}")
+        if (self.shadows or self.target_shadows) and not kernels.available():
+            raise ValueError("AdamStepper shadows need the C kernels (iu.agent.kernels.available())")
+        self.kernel = kernel
         self._lowp_grads: dict[str, torch.Tensor] = {}
-        self._plan: list | bool | None = None  # None: not built yet; False: use opt.step()
+        self._plan: tuple | bool | None = None  # None: not built yet; False: use opt.step()
 
     def reset(self) -> None:
         self._plan = None
 
+    def __getstate__(self) -> dict:
+        # A copy (deepcopy, pickle) rebuilds its plan: the kernel's plan holds raw pointers to
+        # the original's tensors.
+        return {**self.__dict__, "_plan": None}
+
     def refresh_shadows(self) -> None:
-        """Set every shadow from its parameter (after the parameters changed outside `step`)."""
-        for p, name in zip(self.params, self.names):
+        """Set every shadow from its parameter or target (after they changed outside `step`)."""
+        for j, (p, name) in enumerate(zip(self.params, self.names)):
             if name in self.shadows:
                 self.shadows[name].copy_(p.detach())
+            if name in self.target_shadows:
+                self.target_shadows[name].copy_(self.targets[j].detach())
 
-    def _make_plan(self) -> list | bool:
+    def _make_plan(self) -> tuple | bool:
         opt = self.opt
-        if getattr(torch, "_fused_adam_", None) is None:
-            return False
-        plan = []
         for group in opt.param_groups:
-            if not group.get("fused") or group["amsgrad"] or group["maximize"] \
-                    or group.get("decoupled_weight_decay") or group.get("capturable") \
-                    or group.get("differentiable") or torch.is_tensor(group["lr"]):
+            if group["amsgrad"] or group["maximize"] or group.get("decoupled_weight_decay") \
+                    or group.get("capturable") or group.get("differentiable") or torch.is_tensor(group["lr"]):
                 return False
-            name_of = dict(zip(map(id, self.params), self.names))
-            fused = [p for p in group["params"] if name_of[id(p)] not in self.shadows]
-            shadowed = [(p, name_of[id(p)]) for p in group["params"] if name_of[id(p)] in self.shadows]
-            plan.append((group, fused, [opt.state[p]["exp_avg"] for p in fused],
-                         [opt.state[p]["exp_avg_sq"] for p in fused],
-                         [opt.state[p]["step"] for p in group["params"]],
-                         [opt.state[p]["step"] for p in fused],
-                         [(p, name, opt.state[p]) for p, name in shadowed]))
-        return plan
+        betas = {g["betas"] for g in opt.param_groups}
+        eps = {g["eps"] for g in opt.param_groups}
+        states = [opt.state[p] for p in self.params]
+        steps = [s["step"] for s in states]
+        tensors = [*self.params, *(self.targets or [])]
+        if self.kernel and len(betas) == 1 and len(eps) == 1 and kernels.usable(*tensors, action_size=0):
+            (beta1, beta2), = betas
+            group_of = {id(p): g for g in opt.param_groups for p in g["params"]}
+            fused = kernels.FusedAdam(
+                [p.detach() for p in self.params], [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states],
+                lrs=[group_of[id(p)]["lr"] for p in self.params],
+                weight_decays=[group_of[id(p)]["weight_decay"] for p in self.params],
+                beta1=beta1, beta2=beta2, eps=eps.pop(),
+                shadows=[self.shadows.get(n) for n in self.names],
+                targets=None if self.targets is None else [t.detach() for t in self.targets], tau=self.tau,
+                target_shadows=None if self.targets is None else [self.target_shadows.get(n) for n in self.names])
+            return "kernel", fused, steps
+        if self.shadows or self.target_shadows or getattr(torch, "_fused_adam_", None) is None \
+                or not all(g.get("fused") for g in opt.param_groups):
+            return False
+        groups = [(g, g["params"], [opt.state[p]["exp_avg"] for p in g["params"]],
+                   [opt.state[p]["exp_avg_sq"] for p in g["params"]],
+                   [opt.state[p]["step"] for p in g["params"]]) for g in opt.param_groups]
+        return "torch", groups, steps
 
     def step(self, grads: dict[str, torch.Tensor] | None = None) -> None:
-        """One Adam step from the parameters' `.grad`, or first set them from `grads` (by name
-        in the module given to the constructor; a shadowed parameter's gradient may be
-        bfloat16)."""
+        """One Adam step (and soft update) from the parameters' `.grad`, or first set them from
+        `grads` (by name in the module given to the constructor; a shadowed parameter's
+        gradient may be bfloat16)."""
         if grads is not None:
             for p, name in zip(self.params, self.names):
                 if name in self.shadows:  # may be bf16, which `.grad` of a float32 tensor refuses
                     self._lowp_grads[name] = grads[name]
                     p.grad = None
                 else:
-                    p.grad = grads[name]
+                    # torch's fused CPU Adam reads a strided gradient as if it were contiguous
+                    # (torch 2.13: wrong steps, no error), so none reaches it strided.
+                    g = grads[name]
+                    p.grad = g if g.is_contiguous() else g.contiguous()
         if self._plan is None and all(p in self.opt.state for p in self.params):
             self._plan = self._make_plan()
         ready = all(p.grad is not None or name in self._lowp_grads for p, name in zip(self.params, self.names))
         if not self._plan or not ready:
             self._step_with_opt()
             return
-        for group, params, exp_avgs, exp_avg_sqs, all_steps, steps, shadowed in self._plan:
-            torch._foreach_add_(all_steps, 1)
+        kind, plan, steps = self._plan
+        torch._foreach_add_(steps, 1)
+        if kind == "kernel":
+            g = [self._lowp_grads.pop(n) if n in self._lowp_grads else p.grad
+                 for p, n in zip(self.params, self.names)]
+            plan.step(g, torch.stack(steps).tolist())
+            return
+        for group, params, exp_avgs, exp_avg_sqs, group_steps in plan:
             beta1, beta2 = group["betas"]
-            if params:
-                torch._fused_adam_(params, [p.grad for p in params], exp_avgs, exp_avg_sqs, [],
-                                   steps, lr=group["lr"], beta1=beta1, beta2=beta2,
-                                   weight_decay=group["weight_decay"], eps=group["eps"],
-                                   amsgrad=False, maximize=False)
-            for p, name, state in shadowed:
-                kernels.adam_step(p.detach(), self._lowp_grads.pop(name), state["exp_avg"],
-                                  state["exp_avg_sq"], lr=group["lr"], beta1=beta1, beta2=beta2,
-                                  eps=group["eps"], weight_decay=group["weight_decay"],
-                                  step=state["step"].item(), shadow=self.shadows[name])
+            torch._fused_adam_(params, [p.grad for p in params], exp_avgs, exp_avg_sqs, [], group_steps,
+                               lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
+                               eps=group["eps"], amsgrad=False, maximize=False)
+        if self.targets is not None:
+            with torch.no_grad():
+                torch._foreach_lerp_(self.targets, self.params, self.tau)
 
     def _step_with_opt(self) -> None:
-        # The optimiser's own step (the first one, which creates its state, or a non-fused Adam):
-        # the shadowed parameters' gradients promoted to `.grad`, their shadows set after.
+        # The optimiser's own step (the first one, which creates its state, or an Adam the fast
+        # paths do not cover): the shadowed parameters' gradients promoted to `.grad`, then the
+        # soft update, then the shadows set.
         for p, name in zip(self.params, self.names):
             if name in self._lowp_grads:
                 p.grad = self._lowp_grads.pop(name).to(p.dtype)
         self.opt.step()
+        if self.targets is not None:
+            with torch.no_grad():
+                torch._foreach_lerp_(self.targets, self.params, self.tau)
         self.refresh_shadows()
 
 
@@ -169,8 +210,10 @@ class Learner:
 
     `update` does, in order: the critic step (eq. 2-3, every head regressing on the replayed
     action with its own reward and its own target), the actor step (eq. 4, summed over heads,
-    through the critic just updated, its parameters held fixed), then the soft target update.
-    Deterministic on the CPU given `seed` (networks are initialised from their own generator;
+    through the critic just updated, its parameters held fixed), and the soft target update
+    (each network's with its own Adam step, in the same pass; the result is that of updating
+    both targets after both steps, as nothing in the actor step reads or changes the critic's
+    target or parameters). Deterministic on the CPU given `seed` (networks are initialised from their own generator;
     updates draw no random numbers).
     """
 
@@ -199,23 +242,21 @@ class Learner:
             actor_opt=_adam(actor.parameters(), config.actor_lr),
             critic_opt=_adam(critic_groups, config.critic_lr),
         )
-        # bfloat16 shadows of the online and the target W3, kept current by the Adam step and
-        # the soft update in the same pass (kernels.adam_step / lerp_step), so that no update
-        # converts W3 (about 1 ms each for the two at K = 43). Without the C kernels (GPU, no
-        # compiler) the bf16 products convert W3 at each call instead.
+        # bfloat16 shadows of the online and the target W3, kept current by the actor's Adam
+        # step and soft update in the same pass (kernels.FusedAdam), so that no update converts
+        # W3 (about 1 ms each for the two at K = 43). Without the C kernels (GPU, no compiler)
+        # the bf16 products convert W3 at each call instead.
         self._w3_shadow = self._target_w3_shadow = None
         if actor.matmul_dtype is not None and self.device.type == "cpu" and kernels.available():
             self._w3_shadow = actor.w3.detach().to(actor.matmul_dtype)
             self._target_w3_shadow = target_actor.w3.detach().to(actor.matmul_dtype)
         shadows = {"w3": self._w3_shadow} if self._w3_shadow is not None else {}
-        self._actor_step = AdamStepper(self.state.actor_opt, actor, shadows)
-        self._critic_step = AdamStepper(self.state.critic_opt, critic)
-        # Flat, matched parameter lists for the one-call soft update (the shadowed W3 apart).
-        pairs = [*zip(target_actor.parameters(), actor.parameters()),
-                 *zip(target_critic.parameters(), critic.parameters())]
-        if self._w3_shadow is not None:
-            pairs = [(t, w) for t, w in pairs if t is not target_actor.w3]
-        self._targets, self._onlines = [t for t, _ in pairs], [w for _, w in pairs]
+        target_shadows = {"w3": self._target_w3_shadow} if self._w3_shadow is not None else {}
+        # Each network's soft update runs with its own Adam step (the same result as after both
+        # steps: the actor step changes neither the critic nor a target).
+        self._actor_step = AdamStepper(self.state.actor_opt, actor, target=target_actor, tau=config.tau,
+                                       shadows=shadows, target_shadows=target_shadows)
+        self._critic_step = AdamStepper(self.state.critic_opt, critic, target=target_critic, tau=config.tau)
         self._actor_loss_grad_cache: torch.Tensor | None = None
         if self.device.type == "cpu":
             tune_malloc()
@@ -243,7 +284,7 @@ class Learner:
         # Critic step (eq. 2-3): every head at the same replayed action a_j.
         q, saved = s.critic.forward_train(obs, action)
         c_loss, g_q = critic_loss_and_grad(q, rewards, next_q, 1.0 - terminal, cfg.gamma)
-        self._critic_step.step(s.critic.backward(saved, g_q))
+        self._critic_step.step(s.critic.backward(saved, g_q))  # and its soft target update
 
         # Actor step (eq. 4) through the updated critic (Lillicrap's Algorithm 1 order): every
         # head's critic at that head's own action; the gradient reaches the actor through the
@@ -251,13 +292,7 @@ class Learner:
         actions, actor_saved = s.actor.forward_train(obs, self._w3_shadow)
         q_pi, g_actions = s.critic.value_and_action_grad(obs, actions, self._actor_loss_grad(q))
         a_loss = actor_loss(q_pi)
-        shadowed = self._w3_shadow is not None
-        self._actor_step.step(s.actor.backward(actor_saved, g_actions, lowp_grad=shadowed))
-
-        # Soft target update, one fused call over all parameters: t <- t + tau (w - t).
-        torch._foreach_lerp_(self._targets, self._onlines, cfg.tau)
-        if shadowed:
-            kernels.lerp_step(s.target_actor.w3.detach(), s.actor.w3.detach(), cfg.tau, self._target_w3_shadow)
+        self._actor_step.step(s.actor.backward(actor_saved, g_actions, lowp_grad=self._w3_shadow is not None))
         s.num_updates += 1
 
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": q.mean()}

@@ -384,7 +384,7 @@ def critic_heads_backward(saved, gq, need=(True,) * 6):
         flat = dpre.view(K * H, B)
         if need[2] or need[3]:
             duc = torch.mm(a1, flat.t())  # (A+1, K*H)
-            du = duc[:A].t().reshape(K, H, A) if need[2] else None
+            du = duc[:A].t().contiguous().view(K, H, A) if need[2] else None  # contiguous: see AdamStepper
             dc = duc[A].view(K, H) if need[3] else None
         if need[1]:
             da = torch.mm(flat.t(), u.reshape(K * H, A))
