@@ -419,7 +419,8 @@ def test_bfloat16_shadowed_step_matches_the_converting_step():
         m, m_plain = learner.update(_batch(16, 3, seed=i)), plain.update(_batch(16, 3, seed=i))
         assert m == pytest.approx(m_plain, rel=1e-4, abs=1e-6)
     for net in ("actor", "critic", "target_actor", "target_critic"):
-        assert _max_diff(getattr(learner.state, net).parameters(), getattr(plain.state, net).parameters()) < 1e-5
+        ours, theirs = getattr(learner.state, net).parameters(), getattr(plain.state, net).parameters()
+        assert _max_diff(ours, theirs) < 1e-5
 
 
 def test_bfloat16_actor_heads_match_float32_within_bf16_rounding():
@@ -518,8 +519,9 @@ def test_fused_adam_takes_strided_gradients():
     a = Learner(_small_config(), OBS, ACT, 3, seed=2)
     b = copy.deepcopy(a)
     st = b.state
-    b._actor_step = AdamStepper(st.actor_opt, st.actor, target=st.target_actor, tau=a.config.tau, kernel=False)
-    b._critic_step = AdamStepper(st.critic_opt, st.critic, target=st.target_critic, tau=a.config.tau, kernel=False)
+    tau = a.config.tau
+    b._actor_step = AdamStepper(st.actor_opt, st.actor, target=st.target_actor, tau=tau, kernel=False)
+    b._critic_step = AdamStepper(st.critic_opt, st.critic, target=st.target_critic, tau=tau, kernel=False)
     for i in range(2):  # Adam's state, then the steppers' plans (made once, here with the kernel)
         assert a.update(_batch(8, 3, seed=i)) == b.update(_batch(8, 3, seed=i))
     with kernels.use_kernels(False):  # the critic's torch path in both

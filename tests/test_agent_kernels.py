@@ -193,7 +193,7 @@ def test_fused_adam_is_torch_adam_then_lerp(threads, grad_dtype, sizes):
             r.grad = gr.float()
         opt.step()
         targets_before, params_before = [t.clone() for t in targets], [p.clone() for p in params]
-        fused.step(grads, [float(step)] * n)
+        fused.step(grads, float(step))
         for t, t0, p, p0 in zip(targets, targets_before, params, params_before):
             assert not torch.equal(p, p0)
             assert torch.equal(t, t0.lerp(p, 0.05))  # bitwise: the soft update of the new p
@@ -231,9 +231,9 @@ def test_fused_kernels_name_a_bad_argument():
         kernels.FusedAdam([p], [m], [v], **{**adam, "lrs": []})
     fused = kernels.FusedAdam([p], [m], [v], **adam)
     with pytest.raises(ValueError, match="grads"):
-        fused.step([torch.zeros(5)], [1.0])  # wrong size
+        fused.step([torch.zeros(5)], 1.0)  # wrong size
     with pytest.raises(ValueError, match="grads"):
-        fused.step([torch.zeros(4, dtype=torch.bfloat16)], [1.0])  # bf16 only with a shadow
+        fused.step([torch.zeros(4, dtype=torch.bfloat16)], 1.0)  # bf16 only with a shadow
     with pytest.raises(ValueError, match="bias must be"):
         kernels.bias_tanh_bf16(torch.zeros(3, 2, dtype=torch.bfloat16), torch.zeros(2))
 

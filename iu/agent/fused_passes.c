@@ -98,7 +98,7 @@ static inline __attribute__((always_inline)) void adam_range(
 /* The tensors' part that falls in [lo, hi) of their concatenation (see adam_soft_update). */
 static void adam_soft_update_range(long lo, long hi, int count, const long *sizes, float *const *p,
                                    const float *const *g, const uint16_t *const *g16,
-                                   float *const *m, float *const *v, const double *step,
+                                   float *const *m, float *const *v, double step,
                                    const double *lr, const double *wd, double beta1,
                                    double beta2, double eps, uint16_t *const *shadow,
                                    float *const *t, double tau, uint16_t *const *t_shadow) {
@@ -109,8 +109,8 @@ static void adam_soft_update_range(long lo, long hi, int count, const long *size
         const long a = lo > start ? lo - start : 0;
         const long b = hi - start < sizes[j] ? hi - start : sizes[j];
         if (a >= b) continue;
-        const float step_size = (float)(lr[j] / (1.0 - pow(beta1, step[j])));
-        const float bc2_sqrt = (float)sqrt(1.0 - pow(beta2, step[j]));
+        const float step_size = (float)(lr[j] / (1.0 - pow(beta1, step)));
+        const float bc2_sqrt = (float)sqrt(1.0 - pow(beta2, step));
         const float wdj = (float)wd[j];
         const uint16_t *gj16 = g16 ? g16[j] : NULL;
         uint16_t *sj = shadow ? shadow[j] : NULL;
@@ -127,14 +127,14 @@ static void adam_soft_update_range(long lo, long hi, int count, const long *size
 }
 
 /* One Adam step of `count` float32 tensors (tensor j: sizes[j] values at p[j], with its moments
- * m[j], v[j], its step count step[j] (counting this step), lr[j] and weight decay wd[j]); its
+ * m[j], v[j], lr[j] and weight decay wd[j]; `step` counts this step, for all of them); its
  * gradient is g[j] (float32) or, where g16 and g16[j] are not NULL, g16[j] (bf16). Where
  * `shadow` and shadow[j] are not NULL, bf16(p) is written there. Where `t` is not NULL, the
  * soft update t[j] += tau (p[j] - t[j]) follows in the same pass, with bf16(t) written to
  * t_shadow[j] where given. The threads split the tensors' concatenation evenly. */
 void adam_soft_update(int count, const long *sizes, float *const *p, const float *const *g,
                       const uint16_t *const *g16, float *const *m, float *const *v,
-                      const double *step, const double *lr, const double *wd, double beta1,
+                      double step, const double *lr, const double *wd, double beta1,
                       double beta2, double eps, uint16_t *const *shadow, float *const *t,
                       double tau, uint16_t *const *t_shadow, int threads) {
     long total = 0;

@@ -96,7 +96,7 @@ def _build() -> ctypes.CDLL:
                                           _P, _P, _P, _P, _P, _I]
     lib.critic_heads_backward.restype = _I
     _D, _L = ctypes.c_double, ctypes.c_long
-    lib.adam_soft_update.argtypes = [_I, _P, _P, _P, _P, _P, _P, _P, _P, _P, _D, _D, _D, _P, _P, _D, _P, _I]
+    lib.adam_soft_update.argtypes = [_I, _P, _P, _P, _P, _P, _P, _D, _P, _P, _D, _D, _D, _P, _P, _D, _P, _I]
     lib.adam_soft_update.restype = None
     lib.bias_tanh_bf16.argtypes = [_L, _L, _P, _P, _P, _I]
     lib.bias_tanh_bf16.restype = None
@@ -258,22 +258,27 @@ class FusedAdam:
             wd=(ctypes.c_double * n)(*map(float, weight_decays)), shadow=_pointers(shadows),
             t=None if targets is None else _pointers(targets), t_shadow=_pointers(target_shadows))
         self.beta1, self.beta2, self.eps, self.tau = float(beta1), float(beta2), float(eps), float(tau)
+        # The gradients' pointer arrays, filled at each step (NULL where the other one is used).
+        self._g32, self._g16 = (_P * n)(), (_P * n)()
+        self._grads: list = [None] * n
 
-    def step(self, grads, steps) -> None:
+    def step(self, grads, step: float) -> None:
         """One step from `grads` (one per parameter, float32, or bfloat16 where the parameter has
-        a shadow), `steps` the step counts including this one."""
-        c = self._c
-        g32, g16 = [], []
-        for j, (g, size) in enumerate(zip(grads, self.sizes)):
-            g = g.contiguous()  # a strided view (the torch path's dU) is copied once
-            bf16 = g.dtype == torch.bfloat16 and self.shadowed[j]
-            _flat(g, torch.bfloat16 if bf16 else torch.float32, size, f"grads[{j}]")
-            g32.append(None if bf16 else g)
-            g16.append(g if bf16 else None)
-        _lib.adam_soft_update(c["count"], c["sizes"], c["p"], _pointers(g32), _pointers(g16), c["m"], c["v"],
-                              (ctypes.c_double * c["count"])(*steps), c["lr"], c["wd"], self.beta1,
-                              self.beta2, self.eps, c["shadow"], c["t"], self.tau, c["t_shadow"],
-                              torch.get_num_threads())
+        a shadow); `step` is every parameter's step count, this step included."""
+        c, g32, g16 = self._c, self._g32, self._g16
+        for j, g in enumerate(grads):
+            # The checks of `_flat`, inlined: this runs for every parameter at every update.
+            if not g.is_contiguous():
+                g = g.contiguous()  # a strided view (the torch path's dU) is copied once
+            lowp = g.dtype == torch.bfloat16 and self.shadowed[j]
+            if (g.dtype != torch.float32 and not lowp) or not g.is_cpu or g.numel() != self.sizes[j]:
+                _flat(g, torch.bfloat16 if self.shadowed[j] else torch.float32, self.sizes[j], f"grads[{j}]")
+            self._grads[j] = g  # held until the call returns
+            g32[j], g16[j] = (None, g.data_ptr()) if lowp else (g.data_ptr(), None)
+        _lib.adam_soft_update(c["count"], c["sizes"], c["p"], g32, g16, c["m"], c["v"], float(step), c["lr"],
+                              c["wd"], self.beta1, self.beta2, self.eps, c["shadow"], c["t"], self.tau,
+                              c["t_shadow"], torch.get_num_threads())
+        self._grads[:] = [None] * len(self._grads)
 
 
 def bias_tanh_bf16(x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:

@@ -135,17 +135,22 @@ class AdamStepper:
         states = [opt.state[p] for p in self.params]
         steps = [s["step"] for s in states]
         tensors = [*self.params, *(self.targets or [])]
-        if self.kernel and len(betas) == 1 and len(eps) == 1 and kernels.usable(*tensors, action_size=0):
+        same_step = len({float(s) for s in steps}) == 1  # as Adam's parameters always are here
+        if self.kernel and same_step and len(betas) == 1 and len(eps) == 1 \
+                and kernels.usable(*tensors, action_size=0):
             (beta1, beta2), = betas
             group_of = {id(p): g for g in opt.param_groups for p in g["params"]}
             fused = kernels.FusedAdam(
-                [p.detach() for p in self.params], [s["exp_avg"] for s in states], [s["exp_avg_sq"] for s in states],
+                [p.detach() for p in self.params], [s["exp_avg"] for s in states],
+                [s["exp_avg_sq"] for s in states],
                 lrs=[group_of[id(p)]["lr"] for p in self.params],
                 weight_decays=[group_of[id(p)]["weight_decay"] for p in self.params],
                 beta1=beta1, beta2=beta2, eps=eps.pop(),
                 shadows=[self.shadows.get(n) for n in self.names],
-                targets=None if self.targets is None else [t.detach() for t in self.targets], tau=self.tau,
+                targets=None if self.targets is None else [t.detach() for t in self.targets],
+                tau=self.tau,
                 target_shadows=None if self.targets is None else [self.target_shadows.get(n) for n in self.names])
+            self._step_count = float(steps[0])
             return "kernel", fused, steps
         if self.shadows or self.target_shadows or getattr(torch, "_fused_adam_", None) is None \
                 or not all(g.get("fused") for g in opt.param_groups):
@@ -180,7 +185,8 @@ class AdamStepper:
         if kind == "kernel":
             g = [self._lowp_grads.pop(n) if n in self._lowp_grads else p.grad
                  for p, n in zip(self.params, self.names)]
-            plan.step(g, torch.stack(steps).tolist())
+            self._step_count += 1  # = every steps[i], without reading them back
+            plan.step(g, self._step_count)
             return
         for group, params, exp_avgs, exp_avg_sqs, group_steps in plan:
             beta1, beta2 = group["betas"]
@@ -213,8 +219,8 @@ class Learner:
     through the critic just updated, its parameters held fixed), and the soft target update
     (each network's with its own Adam step, in the same pass; the result is that of updating
     both targets after both steps, as nothing in the actor step reads or changes the critic's
-    target or parameters). Deterministic on the CPU given `seed` (networks are initialised from their own generator;
-    updates draw no random numbers).
+    target or parameters). Deterministic on the CPU given `seed` (networks are initialised
+    from their own generator; updates draw no random numbers).
     """
 
     def __init__(self, config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0):

@@ -63,7 +63,8 @@ class Actor(nn.Module):
         actions = _ActorHeads.apply(self.torso(obs), self.w3, self.b3, self.w4, self.b4, self.matmul_dtype)
         return actions.permute(2, 0, 1)
 
-    def forward_train(self, obs: torch.Tensor, w3_lowp: torch.Tensor | None = None) -> tuple[torch.Tensor, tuple]:
+    def forward_train(self, obs: torch.Tensor,
+                      w3_lowp: torch.Tensor | None = None) -> tuple[torch.Tensor, tuple]:
         """`forward` without autograd, for `backward`: the actions (B, K, A) and what
         `backward` reads. `w3_lowp`: a copy of W3 in `matmul_dtype` kept current by the caller
         (the learner's bf16 shadow), used instead of converting W3. Call under `torch.no_grad()`."""
@@ -72,7 +73,8 @@ class Actor(nn.Module):
         act, heads = actor_heads_forward(h2, self.w3, self.b3, self.w4, self.b4, self.matmul_dtype, w3_lowp)
         return act.permute(2, 0, 1), (obs, h1, h2, heads)
 
-    def backward(self, saved: tuple, g_actions: torch.Tensor, lowp_grad: bool = False) -> dict[str, torch.Tensor]:
+    def backward(self, saved: tuple, g_actions: torch.Tensor,
+                 lowp_grad: bool = False) -> dict[str, torch.Tensor]:
         """Gradients of `sum(g_actions * actions)` wrt every parameter, by name (the hand-written
         backward pass of `forward_train`; g_actions (B, K, A)). With `lowp_grad`, the gradient of
         W3 stays in the reduced `matmul_dtype` that its product returns (for an optimiser step
