@@ -133,6 +133,12 @@ class AdamStepper:
         betas = {g["betas"] for g in opt.param_groups}
         eps = {g["eps"] for g in opt.param_groups}
         states = [opt.state[p] for p in self.params]
+        # The step counts as views of one tensor, so that one `add_` counts every parameter's
+        # step (`_foreach_add_` over 0-d tensors cost about 40 us a call on the CPU).
+        counts = torch.stack([s["step"].detach() for s in states])
+        for j, state in enumerate(states):
+            state["step"] = counts[j]
+        self._counts = counts
         steps = [s["step"] for s in states]
         tensors = [*self.params, *(self.targets or [])]
         same_step = len({float(s) for s in steps}) == 1  # as Adam's parameters always are here
@@ -181,7 +187,7 @@ class AdamStepper:
             self._step_with_opt()
             return
         kind, plan, steps = self._plan
-        torch._foreach_add_(steps, 1)
+        self._counts.add_(1)  # every parameter's step count (views of it)
         if kind == "kernel":
             g = [self._lowp_grads.pop(n) if n in self._lowp_grads else p.grad
                  for p, n in zip(self.params, self.names)]
