@@ -2,14 +2,14 @@
 and the fused elementwise passes (`fused_passes.c`: the optimiser step with the soft update, and
 two passes of the bfloat16 path; see its header).
 
-Why the critic kernel: at K = 43 the critic's per-head tensors (K, 400, B) do not fit in the L2 cache, and the
-plain torch path makes about ten passes over them per update (the addmm of the action, the
-trunk add, tanh, the product with v, and as many again backwards). The C kernel keeps each
-head's hidden row in registers and L1; the backward pass recomputes it. See docs/performance.md
-for what it bought.
+Why the critic kernel: at K = 43 the critic's per-head tensors (K, 400, B) do not fit in the L2
+cache, and the plain torch path makes about ten passes over them per update (the addmm of the
+action, the trunk add, tanh, the product with v, and as many again backwards). The C kernel
+keeps each head's hidden row in registers and L1; the backward pass recomputes it. See
+docs/performance.md for what it bought.
 
-The sources are compiled together with the system C compiler (`$CC`, else `cc`) into a cache folder
-(`$IU_KERNEL_CACHE`, else `~/.cache/iu/kernels`), keyed by the source, the flags and the CPU,
+The sources are compiled together with the system C compiler (`$CC`, else `cc`) into a cache
+folder (`$IU_KERNEL_CACHE`, else `~/.cache/iu/kernels`), keyed by the sources, the flags and the CPU,
 and loaded with ctypes; it splits the heads over torch's OpenMP threads. Where
 there is no compiler, the build fails, or `IU_KERNELS=0` is set, `available()` is False and the
 networks use the plain torch path, which computes the same function.
@@ -122,9 +122,10 @@ def available() -> bool:
     return _lib is not None
 
 
-def usable(*tensors: torch.Tensor, action_size: int) -> bool:
-    """Whether the kernel computes on these tensors: float32 on the CPU, an action size of at
-    most MAX_ACTION, the kernel built and not switched off by `use_kernels(False)`."""
+def usable(*tensors: torch.Tensor, action_size: int = 0) -> bool:
+    """Whether the kernels compute on these tensors: float32 on the CPU, an action size (for the
+    critic kernel) of at most MAX_ACTION, the kernels built and not switched off by
+    `use_kernels(False)`."""
     return (_enabled and action_size <= MAX_ACTION
             and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
             and available())
@@ -209,7 +210,7 @@ def _pointers(tensors) -> ctypes.Array | None:
     """A C array of the tensors' data pointers (NULL for None); None if all are None."""
     if all(t is None for t in tensors):
         return None
-    return (_P * len(tensors))(*(None if t is None else t.data_ptr() for t in tensors))
+    return (_P * len(tensors))(*map(_ptr, tensors))
 
 
 class FusedAdam:

@@ -139,11 +139,10 @@ class AdamStepper:
         for j, state in enumerate(states):
             state["step"] = counts[j]
         self._counts = counts
-        steps = [s["step"] for s in states]
         tensors = [*self.params, *(self.targets or [])]
-        same_step = len({float(s) for s in steps}) == 1  # as Adam's parameters always are here
+        same_step = len(set(counts.tolist())) == 1  # as Adam's parameters always are here
         if self.kernel and same_step and len(betas) == 1 and len(eps) == 1 \
-                and kernels.usable(*tensors, action_size=0):
+                and kernels.usable(*tensors):
             (beta1, beta2), = betas
             group_of = {id(p): g for g in opt.param_groups for p in g["params"]}
             fused = kernels.FusedAdam(
@@ -156,15 +155,14 @@ class AdamStepper:
                 targets=None if self.targets is None else [t.detach() for t in self.targets],
                 tau=self.tau,
                 target_shadows=None if self.targets is None else [self.target_shadows.get(n) for n in self.names])
-            self._step_count = float(steps[0])
-            return "kernel", fused, steps
+            return "kernel", fused
         if self.shadows or self.target_shadows or getattr(torch, "_fused_adam_", None) is None \
                 or not all(g.get("fused") for g in opt.param_groups):
             return False
         groups = [(g, g["params"], [opt.state[p]["exp_avg"] for p in g["params"]],
                    [opt.state[p]["exp_avg_sq"] for p in g["params"]],
                    [opt.state[p]["step"] for p in g["params"]]) for g in opt.param_groups]
-        return "torch", groups, steps
+        return "torch", groups
 
     def step(self, grads: dict[str, torch.Tensor] | None = None) -> None:
         """One Adam step (and soft update) from the parameters' `.grad`, or first set them from
@@ -186,13 +184,12 @@ class AdamStepper:
         if not self._plan or not ready:
             self._step_with_opt()
             return
-        kind, plan, steps = self._plan
+        kind, plan = self._plan
         self._counts.add_(1)  # every parameter's step count (views of it)
         if kind == "kernel":
             g = [self._lowp_grads.pop(n) if n in self._lowp_grads else p.grad
                  for p, n in zip(self.params, self.names)]
-            self._step_count += 1  # = every steps[i], without reading them back
-            plan.step(g, self._step_count)
+            plan.step(g, self._counts[0].item())  # all equal (checked when the plan was made)
             return
         for group, params, exp_avgs, exp_avg_sqs, group_steps in plan:
             beta1, beta2 = group["betas"]
@@ -396,6 +393,4 @@ class Learner:
     def refresh_shadows(self) -> None:
         """Set the bf16 shadows of W3 from the parameters. The updates keep them current; call
         this after changing the parameters in any other way (loading does it)."""
-        if self._w3_shadow is not None:
-            self._w3_shadow.copy_(self.state.actor.w3.detach())
-            self._target_w3_shadow.copy_(self.state.target_actor.w3.detach())
+        self._actor_step.refresh_shadows()  # the actor's stepper holds both

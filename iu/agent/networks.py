@@ -244,7 +244,7 @@ def actor_heads_forward(h2, w3, b3, w4, b4, dtype=None, w3_lowp=None):
         w3_flat = w3_flat.to(dtype) if w3_lowp is None else w3_lowp.view(K * H, -1)
         h2 = h2.to(dtype)
         product = torch.mm(w3_flat, h2.t())
-        if dtype == torch.bfloat16 and kernels.usable(b3, action_size=0):
+        if dtype == torch.bfloat16 and kernels.usable(b3):
             h3 = kernels.bias_tanh_bf16(product, b3.reshape(K * H))  # one pass instead of three
         else:
             h3 = torch.add(product, b3.reshape(K * H, 1)).tanh_()  # float32
@@ -271,7 +271,7 @@ def actor_heads_backward(saved, g_act, need=(True,) * 5, lowp_grad=False):
         dw3 = torch.mm(g3, h2).view(K, H, -1) if need[1] else None
         return dh2, dw3, db3, dw4, db4
     # The products in the reduced dtype, dh2 promoted back at once (dW3 too unless lowp_grad).
-    if w3_flat.dtype == torch.bfloat16 and kernels.usable(g3, h3, action_size=0):
+    if w3_flat.dtype == torch.bfloat16 and kernels.usable(g3, h3):
         # The tanh gradient, its bf16 copy and the bias gradient in one pass.
         g3_mm, db3 = kernels.tanh_grad_bf16(g3.view(K * H, B), h3.view(K * H, B))
         db3 = db3.view(K, H)
