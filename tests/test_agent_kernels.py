@@ -1,6 +1,7 @@
 """The fused C kernels against the torch operations they replace: the critic's per-head part,
 the optimiser's Adam step with the soft update, and the bfloat16 path's passes."""
 
+import math
 import subprocess
 import sys
 
@@ -85,11 +86,16 @@ def test_value_and_action_grad_in_one_pass_matches_torch_path(form, per_head, th
 def test_fast_tanh_is_tanh():
     """The kernel's tanh (a rational approximation) over the whole float range, via Q of one
     unit with v = 1, d = 0: Q = tanh(z)."""
-    z = torch.cat([torch.linspace(-12, 12, 200_001), torch.tensor([0.0, 1e-8, -3e-4, 4e-4, 1e30, -1e30])])
+    special = [0.0, 1e-8, -3e-4, 4e-4, 1e30, -1e30, math.inf, -math.inf, math.nan]
+    z = torch.cat([torch.linspace(-12, 12, 200_001), torch.tensor(special)])
     one = torch.ones(1, 1)
     q = kernels.critic_forward(z.view(1, -1).contiguous(), torch.zeros(1, z.numel()),
                                torch.zeros(1, 1, 1), torch.zeros(1, 1), one, torch.zeros(1))
-    torch.testing.assert_close(q.view(-1), torch.tanh(z), rtol=0, atol=5e-7)  # a few float ulps near +-1
+    # a few float ulps near +-1; a NaN stays a NaN (equal_nan), +-inf gives +-1
+    torch.testing.assert_close(q.view(-1), torch.tanh(z), rtol=0, atol=5e-7, equal_nan=True)
+    x = z.view(1, -1).to(torch.bfloat16)
+    torch.testing.assert_close(kernels.bias_tanh_bf16(x, torch.zeros(1)), torch.tanh(x.float()),
+                               rtol=0, atol=5e-7, equal_nan=True)
 
 
 def test_large_actions_and_other_dtypes_take_the_torch_path():

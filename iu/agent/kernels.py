@@ -38,10 +38,13 @@ SOURCES = (Path(__file__).with_name("critic_heads.c"), Path(__file__).with_name(
 # kernel with two more arguments than these wrappers pass; libgomp then aborted the workers).
 _SOURCE_TEXTS = tuple(path.read_bytes() for path in SOURCES)
 # No -ffast-math: linked into a shared object it sets flush-to-zero for the whole process.
-# These flags let the compiler vectorise the reductions and nothing more.
+# These flags let the compiler vectorise the reductions and fuse a * b + c into one FMA (which
+# -std=c99 alone forbids): the critic kernel's rational tanh is a chain of them, and with FMAs
+# its passes ran 1.3-1.4x faster (K = 43, B = 64, one thread: forward 568 -> 403 us, backward
+# 1017 -> 774, the actor step's pass 888 -> 645).
 FLAGS = ["-O3", "-march=native", "-mprefer-vector-width=512", "-fopenmp", "-fPIC", "-shared",
          "-fno-math-errno", "-fno-trapping-math", "-fno-signed-zeros", "-fassociative-math",
-         "-std=c99"]
+         "-ffp-contract=fast", "-std=c99"]
 
 MAX_ACTION = 8
 """The largest action size the kernel handles (larger ones take the torch path)."""
