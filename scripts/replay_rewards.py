@@ -23,7 +23,7 @@ import numpy as np
 from iu.agent.replay import ReplayBuffer
 from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint, read_json
 from iu.experiments.files import atomic_write_bytes
-from iu.experiments.plots import CONFIG_NAME
+from iu.experiments.files import CONFIG_NAME
 
 
 def replay_rewards(run_dir: Path) -> tuple[dict, list[str], np.ndarray]:

@@ -12,6 +12,10 @@ from typing import BinaryIO, Callable, Iterator
 LOCK_NAME = ".lock"
 """The lock file a trainer holds in its run folder (and a sweep in its sweep folder)."""
 
+CONFIG_NAME = "config.json"
+"""A run folder's resolved config (what marks a folder as a run); here so that the torch-free
+plotting code and the trainer name it once."""
+
 
 def atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
     """Call `write(handle)` on a temp file beside `path`, fsync it, then rename it over `path`."""

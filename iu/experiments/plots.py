@@ -39,10 +39,9 @@ from pathlib import Path
 
 import numpy as np
 
-from iu.experiments.files import atomic_write_bytes
+from iu.experiments.files import CONFIG_NAME, atomic_write_bytes
 from iu.experiments.metrics import METRICS_NAME, read_metrics_file
 
-CONFIG_NAME = "config.json"
 FORMATS = ("png", "pdf")
 SUMMARY_FIELDS = ["experiment", "schedule", "tasks", "label", "seeds", "step", "max_step",
                   "reward_mean", "reward_min", "reward_max", "success_mean", "success_min",
@@ -423,7 +422,8 @@ def improved_heads(run: RunData, step: int, window: int = IMPROVED_WINDOW,
 
 
 def heads_table(runs: list[RunData], summary: list[dict]) -> list[dict]:
-    """One row per run: its improved heads at its group's step in `summary` (`summarise`)."""
+    """One row per run: its improved heads at its group's step in `summary` (`summarise`);
+    `improved_heads` and `not_improved_heads` are lists of task names (joined by "; " in heads.csv)."""
     steps = {(row["schedule"], row["tasks"]): row["step"] for row in summary}
     rows = []
     for (schedule, tasks), group in _group(runs).items():
@@ -434,8 +434,8 @@ def heads_table(runs: list[RunData], summary: list[dict]) -> list[dict]:
             rows.append({
                 "experiment": run.experiment, "schedule": schedule, "tasks": tasks, "seed": run.seed,
                 "step": steps[schedule, tasks], "heads": len(better), "improved": int(better.sum()),
-                "improved_heads": "; ".join(n for n, b in zip(run.task_names, better) if b),
-                "not_improved_heads": "; ".join(n for n, b in zip(run.task_names, better) if not b),
+                "improved_heads": [n for n, b in zip(run.task_names, better) if b],
+                "not_improved_heads": [n for n, b in zip(run.task_names, better) if not b],
             })
     return rows
 
@@ -450,10 +450,10 @@ def _heads_md(rows: list[dict]) -> list[str]:
     for row in rows:
         groups.setdefault((row["schedule"], row["tasks"]), []).append(row)
     for (schedule, tasks), group in groups.items():
-        sets = [set(filter(None, r["improved_heads"].split("; "))) for r in group]
+        sets = [set(r["improved_heads"]) for r in group]
         every = set.intersection(*sets)
         # in task order: a head no seed improved is among the first seed's not-improved heads
-        never = [n for n in group[0]["not_improved_heads"].split("; ") if n and not any(n in s for s in sets)]
+        never = [n for n in group[0]["not_improved_heads"] if not any(n in s for s in sets)]
         per_seed = ", ".join(str(r["improved"]) for r in group)
         lines.append(f"| {schedule} | {curve_label(tasks)} | {group[0]['step']} | {per_seed} of "
                      f"{group[0]['heads']} | {len(every)} | {'; '.join(never) or '-'} |")
@@ -465,7 +465,8 @@ def _csv(table: list[dict], path: Path, fields: list[str] = SUMMARY_FIELDS) -> P
     writer = csv.DictWriter(buf, fieldnames=fields, lineterminator="\n")
     writer.writeheader()
     for row in table:
-        writer.writerow({k: repr(v) if isinstance(v, float) else v for k, v in row.items()})
+        writer.writerow({k: repr(v) if isinstance(v, float) else "; ".join(v) if isinstance(v, list) else v
+                         for k, v in row.items()})
     atomic_write_bytes(path, buf.getvalue().encode())
     return path
 

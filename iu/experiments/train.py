@@ -29,10 +29,9 @@ from iu.experiments.checkpoint import (
     write_json,
 )
 from iu.experiments.evaluate import Evaluator
-from iu.experiments.files import LOCK_NAME, exclusive_lock
+from iu.experiments.files import CONFIG_NAME, LOCK_NAME, exclusive_lock
 from iu.experiments.metrics import METRICS_NAME, read_metrics_file
 
-CONFIG_NAME = "config.json"
 PROGRESS_NAME = "progress.json"
 PROGRESS_EVERY = 1_000  # steps between progress.json updates (read by `iu sweep`)
 
