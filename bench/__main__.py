@@ -7,8 +7,9 @@ threads (these machines are shared and noisy, so absolute numbers from different
 comparable):
 - learner updates/s for K in {1, 18, 43} at batch 64 and 256, against the per-head-loop reference
   and against the machine's own limit (the update's FLOPs at the sustained rate of one plain
-  float32 matmul of the same total FLOPs); the same with `precision="bfloat16"` (the actor's
-  layer-3 products on bf16 copies), against the same float32 limit;
+  float32 matmul of the same total FLOPs, timed in the same alternating rounds as the learner);
+  the same with `precision="bfloat16"` (the actor's layer-3 products on bf16 copies), against
+  the same float32 limit;
 - end-to-end training steps/s at K = 1 against Stable-Baselines3's DDPG (optional extra `bench`);
 - evaluating 43 heads x 10 episodes batched against 430 sequential episodes;
 - the environment step against the raw MuJoCo physics it contains.
@@ -32,20 +33,6 @@ TARGETS = {
     "eval_ratio": 10.0,
     "env_ratio_max": 1.3,
 }
-
-
-def matmul_flops_per_s(flops: float, seconds: float = 1.0) -> float:
-    """Sustained float32 FLOP/s of one square matmul whose FLOP count (2 n^3) equals `flops`."""
-    n = max(16, round((flops / 2) ** (1 / 3)))
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    out = torch.empty(n, n)
-    for _ in range(3):
-        torch.mm(a, b, out=out)
-    count, start = 0, time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        torch.mm(a, b, out=out)
-        count += 1
-    return 2 * n**3 * count / (time.perf_counter() - start)
 
 
 def machine() -> dict:
@@ -79,10 +66,8 @@ def run(quick: bool, skip: set[str], device: str) -> dict:
                 cfg = AgentConfig(batch_size=batch, device=device, precision=precision)
                 # The bf16 rows: the learner alone (its references are the float32 rows').
                 row = learner_speed.measure(k, batch, seconds, config=cfg, reference=not bf16,
-                                            unfused=not bf16, float32=bf16)
-                limit = matmul_flops_per_s(row["flops_per_update"], seconds / 2) / row["flops_per_update"]
-                row = {**row, "limit_updates_per_s": limit,
-                       "fraction_of_limit": row["updates_per_s"] / limit}
+                                            unfused=not bf16, float32=bf16, limit=True)
+                limit = row["limit_updates_per_s"]
                 results["learner"].append(row)
                 against = (f"float32 {row['float32_updates_per_s']:6.1f}" if bf16 else
                            f"unfused {row['unfused_updates_per_s']:6.1f}, reference "

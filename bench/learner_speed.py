@@ -8,8 +8,10 @@ The stacked learner is also timed with its fused critic kernel switched off ("un
 the same fixed batch, in alternating rounds within one process, so that their ratios hold on a
 shared, noisy machine; the rate reported is the median over rounds. `flops_per_update` counts the matmul FLOPs of one update
 analytically (2 per multiply-add: forward, weight gradients, and the input gradients the
-update needs); elementwise work is not counted. `matmul_gflops` is this machine's float32
-matmul rate (1024 x 1024, same threads), measured in the same run.
+update needs); elementwise work is not counted. The limit (`limit=True`) is the machine's own:
+one plain float32 square matmul of the same FLOPs as an update, timed in the same alternating
+rounds as the learners (so that a slow spell of this shared machine falls on both), its rate in
+matmuls per second read as updates per second.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ import argparse
 import dataclasses
 import statistics
 import time
+from typing import Callable
 
 import torch
 
@@ -47,18 +50,11 @@ def flops_per_update(K: int, batch: int, obs_dim: int = 8, action_dim: int = 2,
     return batch * (target + critic_step + actor_step)
 
 
-def matmul_gflops(n: int = 1024, seconds: float = 0.5) -> float:
-    """Float32 matmul rate of this machine (best of a few rounds)."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    a @ b
-    best = 0.0
-    for _ in range(5):
-        t0, reps = time.perf_counter(), 0
-        while time.perf_counter() - t0 < seconds / 5:
-            a @ b
-            reps += 1
-        best = max(best, 2 * n ** 3 * reps / (time.perf_counter() - t0) / 1e9)
-    return best
+def square_matmul(flops: float) -> Callable[[], torch.Tensor]:
+    """One float32 matmul of two n x n matrices with 2 n^3 as close to `flops` as can be."""
+    n = max(16, round((flops / 2) ** (1 / 3)))
+    a, b, out = torch.randn(n, n), torch.randn(n, n), torch.empty(n, n)
+    return lambda: torch.mm(a, b, out=out)
 
 
 def _batch(K: int, B: int, obs_dim: int, action_dim: int, device: str = "cpu") -> Batch:
@@ -80,7 +76,7 @@ def _rate(fn, seconds: float) -> float:
 
 def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None = None, obs_dim: int = 8,
             action_dim: int = 2, config: AgentConfig | None = None, reference: bool = True,
-            unfused: bool = True, float32: bool = False, rounds: int = 5,
+            unfused: bool = True, float32: bool = False, limit: bool = False, rounds: int = 5,
             threads: int | None = None) -> dict:
     """Updates per second of `Learner` (and of the per-head-loop reference) at K heads.
 
@@ -88,7 +84,8 @@ def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None
     sets torch's thread count (default: leave it as the caller set it; the command line uses 2).
     `device` overrides `config.device`; every update ends with `.item()` on its metrics, so GPU
     timings include the synchronisation. `unfused`: also time the learner with its critic
-    kernel switched off; `float32`: also time a float32 learner (for a reduced `precision`)."""
+    kernel switched off; `float32`: also time a float32 learner (for a reduced `precision`);
+    `limit`: also time the matmul limit (`limit_updates_per_s`, and `fraction_of_limit`)."""
     if threads is not None:
         torch.set_num_threads(threads)
     cfg = config or AgentConfig(batch_size=batch)
@@ -108,6 +105,10 @@ def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None
     if reference:
         ref = ReferenceLearner(cfg, learner.state.actor, learner.state.critic)
         fns["reference_updates_per_s"] = lambda: ref.update(b)
+    flops = flops_per_update(K, batch, obs_dim, action_dim, cfg.actor_hidden, cfg.critic_hidden,
+                             cfg.critic_form)
+    if limit:
+        fns["limit_updates_per_s"] = square_matmul(flops)
     for fn in fns.values():  # warm-up: allocations, first-call dispatch
         for _ in range(3):
             fn()
@@ -123,10 +124,11 @@ def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None
         out["reference_updates_per_s"] = float("nan")
     out.setdefault("unfused_updates_per_s", float("nan"))
     out.setdefault("float32_updates_per_s", float("nan"))
+    out.setdefault("limit_updates_per_s", float("nan"))
+    out["fraction_of_limit"] = out["updates_per_s"] / out["limit_updates_per_s"]
     out["speedup"] = out["updates_per_s"] / out["reference_updates_per_s"]
-    out["flops_per_update"] = flops_per_update(K, batch, obs_dim, action_dim, cfg.actor_hidden,
-                                               cfg.critic_hidden, cfg.critic_form)
-    out["gflops_per_s"] = out["flops_per_update"] * out["updates_per_s"] / 1e9
+    out["flops_per_update"] = flops
+    out["gflops_per_s"] = flops * out["updates_per_s"] / 1e9
     return out
 
 
@@ -140,18 +142,17 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--threads", type=int, default=THREADS)
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    peak = matmul_gflops()
-    print(f"torch {torch.__version__}, {args.threads} threads, float32 matmul {peak:.0f} GFLOP/s")
+    print(f"torch {torch.__version__}, {args.threads} threads; limit: a float32 matmul of the update's FLOPs")
     print(f"{'K':>3} {'batch':>5} {'updates/s':>10} {'unfused':>8} {'reference':>10} {'speedup':>8} "
-          f"{'MFLOP/upd':>10} {'GFLOP/s':>8} {'% matmul':>8}")
+          f"{'MFLOP/upd':>10} {'GFLOP/s':>8} {'limit':>8} {'% limit':>8}")
     for B in args.batches:
         for K in args.heads:
             cfg = AgentConfig(batch_size=B, precision=args.precision)
-            r = measure(K, B, args.seconds, config=cfg, reference=not args.no_reference)
+            r = measure(K, B, args.seconds, config=cfg, reference=not args.no_reference, limit=True)
             print(f"{K:>3} {B:>5} {r['updates_per_s']:>10.1f} {r['unfused_updates_per_s']:>8.1f} "
                   f"{r['reference_updates_per_s']:>10.1f} "
                   f"{r['speedup']:>7.1f}x {r['flops_per_update'] / 1e6:>10.1f} {r['gflops_per_s']:>8.1f} "
-                  f"{100 * r['gflops_per_s'] / peak:>7.0f}%", flush=True)
+                  f"{r['limit_updates_per_s']:>8.1f} {100 * r['fraction_of_limit']:>7.0f}%", flush=True)
 
 
 if __name__ == "__main__":

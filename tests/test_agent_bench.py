@@ -4,7 +4,7 @@ import pytest
 import torch
 from torch.utils.flop_counter import FlopCounterMode
 
-from bench.learner_speed import _batch, flops_per_update, measure
+from bench.learner_speed import _batch, flops_per_update, measure, square_matmul
 from iu.agent import AgentConfig, Learner, kernels
 
 
@@ -26,10 +26,20 @@ def test_flops_per_update_matches_counted_matmuls(K, form):
 def test_measure_smoke():
     threads = torch.get_num_threads()
     cfg = AgentConfig(actor_hidden=16, critic_hidden=16, batch_size=8)
-    r = measure(3, batch=8, seconds=0.2, config=cfg, rounds=2, threads=1)
+    r = measure(3, batch=8, seconds=0.2, config=cfg, rounds=2, threads=1, limit=True)
     torch.set_num_threads(threads)
     assert r["updates_per_s"] > 0 and r["reference_updates_per_s"] > 0
     assert r["flops_per_update"] == flops_per_update(3, 8, 8, 2, 16, 16)
+    assert r["limit_updates_per_s"] > 0
+    assert r["fraction_of_limit"] == r["updates_per_s"] / r["limit_updates_per_s"]
+
+
+def test_square_matmul_has_the_update_flops():
+    """The limit's matmul: 2 n^3 within rounding of the update's FLOPs (n rounded to an integer)."""
+    flops = flops_per_update(43, 64)
+    out = square_matmul(flops)()
+    n = out.shape[0]
+    assert out.shape == (n, n) and abs(2 * n**3 - flops) <= 2 * ((n + 0.5) ** 3 - n**3)
 
 
 def test_measure_bfloat16_against_float32_smoke():
