@@ -93,9 +93,9 @@ def test_fast_tanh_is_tanh():
                                torch.zeros(1, 1, 1), torch.zeros(1, 1), one, torch.zeros(1))
     # a few float ulps near +-1; a NaN stays a NaN (equal_nan), +-inf gives +-1
     torch.testing.assert_close(q.view(-1), torch.tanh(z), rtol=0, atol=5e-7, equal_nan=True)
-    x = z.view(1, -1).to(torch.bfloat16)
-    torch.testing.assert_close(kernels.bias_tanh_bf16(x, torch.zeros(1)), torch.tanh(x.float()),
-                               rtol=0, atol=5e-7, equal_nan=True)
+    x = z.view(1, -1).to(torch.bfloat16)  # the actor's tanh, as layer 3 of one unit
+    _, h3 = kernels.actor_out_forward(x, torch.zeros(1), torch.zeros(1, 1, 1), torch.zeros(1, 1))
+    torch.testing.assert_close(h3, torch.tanh(x.float()), rtol=0, atol=5e-7, equal_nan=True)
 
 
 def test_large_actions_and_other_dtypes_take_the_torch_path():
@@ -213,13 +213,64 @@ def test_fused_adam_is_torch_adam_then_lerp(threads, grad_dtype, sizes):
             assert torch.equal(t_shadows[j], targets[j].to(torch.bfloat16))
 
 
-def test_bias_tanh_bf16_is_the_torch_expression():
-    g = torch.Generator().manual_seed(0)
-    x = (torch.randn(301, 67, generator=g) * 3).to(torch.bfloat16)
-    bias = torch.randn(301, generator=g)
-    out = kernels.bias_tanh_bf16(x, bias)
-    assert out.dtype == torch.float32 and out.shape == (301, 67)
-    torch.testing.assert_close(out, torch.tanh(x.float() + bias[:, None]), rtol=0, atol=5e-7)
+def _actor_out_case(K, A, B, seed=0):
+    """Layer-3 products, parameters and an actions' gradient at the actor's shapes (H = 200)."""
+    g = torch.Generator().manual_seed(seed)
+    H = 200
+    x = torch.randn(K * H, B, generator=g) * 2
+    b3, w4, b4 = torch.randn(K * H, generator=g), torch.randn(K, A, H, generator=g) * 0.1, torch.randn(K, A, generator=g)
+    return x, b3, w4, b4, torch.randn(K, A, B, generator=g)
+
+
+def _actor_out_torch(x, b3, w4, b4):
+    """The torch expressions that `actor_out_forward` replaces."""
+    K, A, H = w4.shape
+    h3 = torch.tanh(x.float() + b3[:, None])
+    act = torch.tanh(torch.baddbmm(b4.unsqueeze(2), w4, h3.view(K, H, -1)))
+    return act, h3
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("K,A,B,threads", [(43, 2, 64, 2), (3, 1, 300, 1), (1, 5, 17, 2), (7, 2, 257, 2)])
+def test_actor_out_forward_is_the_torch_expression(dtype, K, A, B, threads):
+    x, b3, w4, b4, _ = _actor_out_case(K, A, B)
+    x = x.to(dtype)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        act, h3 = kernels.actor_out_forward(x, b3, w4, b4)
+        act_only, none = kernels.actor_out_forward(x, b3, w4, b4, keep_h3=False)
+    finally:
+        torch.set_num_threads(previous)
+    ref_act, ref_h3 = _actor_out_torch(x, b3, w4, b4)
+    assert act.shape == (K, A, B) and h3.shape == (K * 200, B) and none is None
+    torch.testing.assert_close(h3, ref_h3, rtol=0, atol=5e-7)
+    torch.testing.assert_close(act, ref_act, rtol=1e-5, atol=2e-6)
+    assert torch.equal(act_only, act)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("K,A,B,threads", [(43, 2, 64, 2), (3, 1, 300, 1), (1, 5, 17, 2), (7, 2, 257, 2)])
+def test_actor_out_backward_is_the_torch_expression(dtype, K, A, B, threads):
+    x, b3, w4, b4, g_act = _actor_out_case(K, A, B, seed=1)
+    act, h3 = _actor_out_torch(x, b3, w4, b4)
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        g3, db3, dw4, db4 = kernels.actor_out_backward(g_act, act, h3, w4, dtype)
+    finally:
+        torch.set_num_threads(previous)
+    g_out = torch.ops.aten.tanh_backward(g_act, act)
+    ref_g3 = torch.ops.aten.tanh_backward(torch.bmm(w4.transpose(1, 2), g_out), h3.view(K, 200, B)).view(K * 200, B)
+    assert g3.dtype == dtype and db3.dtype == dw4.dtype == db4.dtype == torch.float32
+    if dtype == torch.bfloat16:  # bf16 rounding of the same values
+        torch.testing.assert_close(g3.float(), ref_g3, rtol=2 ** -8, atol=1e-7)
+        assert (g3 == ref_g3.to(torch.bfloat16)).float().mean() > 0.99
+    else:
+        torch.testing.assert_close(g3, ref_g3, rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(db3, ref_g3.sum(1), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(dw4, torch.bmm(g_out, h3.view(K, 200, B).transpose(1, 2)), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(db4, g_out.sum(2), rtol=1e-5, atol=1e-5)
 
 
 def test_fused_kernels_name_a_bad_argument():
@@ -240,17 +291,13 @@ def test_fused_kernels_name_a_bad_argument():
         fused.step([torch.zeros(5)], 1.0)  # wrong size
     with pytest.raises(ValueError, match="grads"):
         fused.step([torch.zeros(4, dtype=torch.bfloat16)], 1.0)  # bf16 only with a shadow
-    with pytest.raises(ValueError, match="bias must be"):
-        kernels.bias_tanh_bf16(torch.zeros(3, 2, dtype=torch.bfloat16), torch.zeros(2))
-
-
-def test_tanh_grad_bf16_is_the_torch_expression():
-    g = torch.Generator().manual_seed(1)
-    grad, h = torch.randn(301, 67, generator=g), torch.tanh(torch.randn(301, 67, generator=g) * 2)
-    x, row_sum = kernels.tanh_grad_bf16(grad, h)
-    expected = torch.ops.aten.tanh_backward(grad, h)
-    assert x.dtype == torch.bfloat16 and row_sum.dtype == torch.float32
-    # bf16 rounding of the same product (torch's tanh_backward may round 1 - h^2 differently)
-    torch.testing.assert_close(x.float(), expected, rtol=2 ** -8, atol=1e-7)
-    assert (x == expected.to(torch.bfloat16)).float().mean() > 0.99
-    torch.testing.assert_close(row_sum, expected.sum(1), rtol=1e-5, atol=1e-5)
+    x, b3, w4, b4, g_act = _actor_out_case(2, 2, 8)
+    with pytest.raises(ValueError, match="b3 must be"):
+        kernels.actor_out_forward(x, b3[:-1], w4, b4)
+    with pytest.raises(ValueError, match="x must be float32 or bfloat16"):
+        kernels.actor_out_forward(x.double(), b3, w4, b4)
+    act, h3 = kernels.actor_out_forward(x, b3, w4, b4)
+    with pytest.raises(ValueError, match="g_act must be"):
+        kernels.actor_out_backward(g_act.transpose(1, 2), act, h3, w4)  # not contiguous
+    with pytest.raises(ValueError, match="dtype must be"):
+        kernels.actor_out_backward(g_act, act, h3, w4, torch.float16)

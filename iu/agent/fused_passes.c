@@ -1,10 +1,11 @@
 /* Fused elementwise passes, compiled as one translation unit after critic_heads.c (whose
- * fast_tanh they use) and loaded by iu/agent/kernels.py:
+ * fast_tanh and CHUNK they use) and loaded by iu/agent/kernels.py:
  * - the optimiser step: Adam over a list of parameters with the soft target update of each
  *   (t += tau (p - t)) in the same pass, and, where a parameter has them, its bfloat16 copy
  *   ("shadow") and its target's, written while the values are in registers;
- * - two passes of the bfloat16 path (AgentConfig.precision): the bias + tanh of a bf16 product
- *   written as float32, and the gradient through that tanh written as bf16 with its row sums.
+ * - the actor's per-head layers 3 and 4 after its layer-3 product (float32, or bf16 under
+ *   AgentConfig.precision): forward from the product to the actions, and backward from the
+ *   actions' gradient to the layer-3 gradient that the two products dh2 and dW3 read.
  *
  * Why one optimiser pass: Adam (torch's fused kernel, one call per parameter group) and the soft
  * update (`_foreach_lerp_`) each streamed every parameter, and at K = 43 the per-head W3 alone is
@@ -144,46 +145,123 @@ void adam_soft_update(int count, const long *sizes, float *const *p, const float
                                             beta1, beta2, eps, shadow, t, tau, t_shadow))
 }
 
-static inline void bias_tanh_range(long lo, long hi, long cols, const uint16_t *restrict x,
-                                   const float *restrict bias, float *restrict out) {
-    for (long r = lo; r < hi; r++) {
-        const float br = bias[r];
-        const uint16_t *xr = x + r * cols;
-        float *outr = out + r * cols;
-        for (long c = 0; c < cols; c++) outr[c] = fast_tanh(bf16_to_float(xr[c]) + br);
-    }
-}
-
-static inline void tanh_grad_range(long lo, long hi, long cols, const float *restrict g,
-                                   const float *restrict h, uint16_t *restrict out,
-                                   float *restrict row_sum) {
-    for (long r = lo; r < hi; r++) {
-        const float *gr = g + r * cols, *hr = h + r * cols;
-        uint16_t *outr = out + r * cols;
-        float s = 0.0f;
-        for (long c = 0; c < cols; c++) {
-            const float x = gr[c] * (1.0f - hr[c] * hr[c]);
-            s += x;
-            outr[c] = float_to_bf16(x);
+/* Layers 3-4 of the actor for heads [lo, hi) (see actor_out_forward). */
+static void actor_out_forward_range(long lo, long hi, long H, long A, long B,
+                                    const float *restrict x32, const uint16_t *restrict x16,
+                                    const float *restrict b3, const float *restrict w4,
+                                    const float *restrict b4, float *restrict h3,
+                                    float *restrict act) {
+    float scratch[CHUNK];
+    for (long k = lo; k < hi; k++) {
+        float *ak = act + k * A * B;
+        for (long j = 0; j < A; j++)
+            for (long b = 0; b < B; b++) ak[j * B + b] = b4[k * A + j];
+        for (long b0 = 0; b0 < B; b0 += CHUNK) {
+            const long n = B - b0 < CHUNK ? B - b0 : CHUNK;
+            for (long h = 0; h < H; h++) {
+                const long row = k * H + h;
+                const float br = b3[row];
+                float *t = h3 ? h3 + row * B + b0 : scratch;
+                if (x16) {
+                    const uint16_t *xr = x16 + row * B + b0;
+                    for (long b = 0; b < n; b++) t[b] = fast_tanh(bf16_to_float(xr[b]) + br);
+                } else {
+                    const float *xr = x32 + row * B + b0;
+                    for (long b = 0; b < n; b++) t[b] = fast_tanh(xr[b] + br);
+                }
+                for (long j = 0; j < A; j++) {
+                    const float w = w4[(k * A + j) * H + h];
+                    float *aj = ak + j * B + b0;
+                    for (long b = 0; b < n; b++) aj[b] += w * t[b];
+                }
+            }
         }
-        row_sum[r] = s;
+        for (long i = 0; i < A * B; i++) ak[i] = fast_tanh(ak[i]);
     }
 }
 
-/* out (rows, cols) float32 = tanh(x + bias[row]), x (rows, cols) bfloat16: the layer-3
- * activation of the actor from its bf16 product, in one pass (torch needed three: the add that
- * promotes, tanh, and the copy). */
-void bias_tanh_bf16(long rows, long cols, const uint16_t *x, const float *bias, float *out,
-                    int threads) {
-    const int nt = threads_for(rows * cols, threads);
-    SPLIT(rows, nt, bias_tanh_range(lo, hi, cols, x, bias, out))
+/* The actor's layers 3 and 4 after its layer-3 product x (K*H rows, B columns; bf16 where x16
+ * is not NULL, else float32 x32), in one pass over x:
+ *   h3 = tanh(x + b3[row]), written to h3 (K*H, B) unless h3 is NULL (no backward pass follows);
+ *   act[k, j, :] = tanh(b4[k, j] + sum_h w4[k, j, h] h3[k H + h, :]), act (K, A, B).
+ * torch made four passes and a product of inner size A (the add that promotes, tanh, the baddbmm,
+ * tanh). The heads split over the threads. */
+void actor_out_forward(long K, long H, long A, long B, const float *x32, const uint16_t *x16,
+                       const float *b3, const float *w4, const float *b4, float *h3, float *act,
+                       int threads) {
+    const int nt = K < threads ? (int)K : threads;
+    SPLIT(K, nt, actor_out_forward_range(lo, hi, H, A, B, x32, x16, b3, w4, b4, h3, act))
 }
 
-/* The gradient through h = tanh(.), x = g (1 - h^2) (rows, cols), written as bfloat16 for the
- * bf16 products that read it, with its row sums in float32 (the bias gradient): one pass where
- * torch made three (tanh_backward, the sum, the conversion). */
-void tanh_grad_bf16(long rows, long cols, const float *g, const float *h, uint16_t *out,
-                    float *row_sum, int threads) {
-    const int nt = threads_for(rows * cols, threads);
-    SPLIT(rows, nt, tanh_grad_range(lo, hi, cols, g, h, out, row_sum))
+/* The gradients of heads [lo, hi) (see actor_out_backward). */
+static void actor_out_backward_range(long lo, long hi, long H, long A, long B,
+                                     const float *restrict g_act, const float *restrict act,
+                                     const float *restrict h3, const float *restrict w4,
+                                     float *restrict g_out, float *restrict db4,
+                                     float *restrict dw4, float *restrict g32,
+                                     uint16_t *restrict g16, float *restrict db3) {
+    float s[CHUNK];
+    for (long k = lo; k < hi; k++) {
+        const float *gk = g_act + k * A * B, *actk = act + k * A * B;
+        float *gok = g_out + k * A * B;
+        for (long i = 0; i < A * B; i++) gok[i] = gk[i] * (1.0f - actk[i] * actk[i]);
+        for (long j = 0; j < A; j++) {
+            float sum = 0.0f;
+            for (long b = 0; b < B; b++) sum += gok[j * B + b];
+            db4[k * A + j] = sum;
+        }
+        for (long h = 0; h < H; h++) {
+            const long row = k * H + h;
+            float d3 = 0.0f;
+            for (long j = 0; j < A; j++) dw4[(k * A + j) * H + h] = 0.0f;
+            for (long b0 = 0; b0 < B; b0 += CHUNK) {
+                const long n = B - b0 < CHUNK ? B - b0 : CHUNK;
+                const float *hr = h3 + row * B + b0;
+                for (long b = 0; b < n; b++) s[b] = 0.0f;
+                for (long j = 0; j < A; j++) {
+                    const float w = w4[(k * A + j) * H + h];
+                    const float *goj = gok + j * B + b0;
+                    float acc = 0.0f;
+                    for (long b = 0; b < n; b++) {
+                        s[b] += w * goj[b];
+                        acc += goj[b] * hr[b];
+                    }
+                    dw4[(k * A + j) * H + h] += acc;
+                }
+                if (g16) {
+                    uint16_t *out = g16 + row * B + b0;
+                    for (long b = 0; b < n; b++) {
+                        const float x = s[b] * (1.0f - hr[b] * hr[b]);
+                        d3 += x;
+                        out[b] = float_to_bf16(x);
+                    }
+                } else {
+                    float *out = g32 + row * B + b0;
+                    for (long b = 0; b < n; b++) {
+                        const float x = s[b] * (1.0f - hr[b] * hr[b]);
+                        d3 += x;
+                        out[b] = x;
+                    }
+                }
+            }
+            db3[row] = d3;
+        }
+    }
+}
+
+/* The gradients of sum(g_act * act) through the actor's layers 4 and 3 (act, h3 from
+ * actor_out_forward; g_act (K, A, B)), in one pass over h3:
+ *   g_out = g_act (1 - act^2) (K, A, B), db4 = its sums over B (K, A),
+ *   dw4[k, j, h] = sum_b g_out[k, j, b] h3[k H + h, b] (K, A, H),
+ *   the layer-3 gradient g3 = (sum_j w4[k, j, h] g_out[k, j, :]) (1 - h3^2) (K*H, B), bf16 into
+ *   g16 where it is not NULL (for the bf16 products that read it), else float32 into g32, and
+ *   its row sums db3 (K*H) in float32.
+ * torch made seven passes (two tanh_backward, two batched products of inner size A, two sums,
+ * the conversion). The heads split over the threads. */
+void actor_out_backward(long K, long H, long A, long B, const float *g_act, const float *act,
+                        const float *h3, const float *w4, float *g_out, float *db4, float *dw4,
+                        float *g32, uint16_t *g16, float *db3, int threads) {
+    const int nt = K < threads ? (int)K : threads;
+    SPLIT(K, nt, actor_out_backward_range(lo, hi, H, A, B, g_act, act, h3, w4, g_out, db4, dw4,
+                                          g32, g16, db3))
 }

@@ -101,10 +101,10 @@ def _build() -> ctypes.CDLL:
     _D, _L = ctypes.c_double, ctypes.c_long
     lib.adam_soft_update.argtypes = [_I, _P, _P, _P, _P, _P, _P, _D, _P, _P, _D, _D, _D, _P, _P, _D, _P, _I]
     lib.adam_soft_update.restype = None
-    lib.bias_tanh_bf16.argtypes = [_L, _L, _P, _P, _P, _I]
-    lib.bias_tanh_bf16.restype = None
-    lib.tanh_grad_bf16.argtypes = [_L, _L, _P, _P, _P, _P, _I]
-    lib.tanh_grad_bf16.restype = None
+    lib.actor_out_forward.argtypes = [_L, _L, _L, _L, _P, _P, _P, _P, _P, _P, _P, _I]
+    lib.actor_out_forward.restype = None
+    lib.actor_out_backward.argtypes = [_L, _L, _L, _L, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _I]
+    lib.actor_out_backward.restype = None
     return lib
 
 
@@ -285,24 +285,48 @@ class FusedAdam:
         self._grads[:] = [None] * len(self._grads)
 
 
-def bias_tanh_bf16(x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
-    """`tanh(x.float() + bias[:, None])` as a new float32 tensor, for x (rows, cols) bfloat16 and
-    bias (rows,) float32, in one pass (tanh within a few float ulps of torch's)."""
-    rows, cols = x.shape
-    _flat(x, torch.bfloat16, rows * cols, "x")
-    _flat(bias, torch.float32, rows, "bias")
-    out = torch.empty(rows, cols)
-    _lib.bias_tanh_bf16(rows, cols, x.data_ptr(), bias.data_ptr(), out.data_ptr(), torch.get_num_threads())
-    return out
+def actor_out_forward(x: torch.Tensor, b3: torch.Tensor, w4: torch.Tensor, b4: torch.Tensor,
+                      keep_h3: bool = True) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """The actor's layers 3-4 after its layer-3 product x (K*H, B), float32 or bfloat16:
+    `h3 = tanh(x.float() + b3[:, None])` and `act = tanh(b4[..., None] + w4 @ h3.view(K, H, B))`
+    in one pass (tanh within a few float ulps of torch's). b3 (K*H,), w4 (K, A, H), b4 (K, A)
+    float32. Returns act (K, A, B) and h3 (K*H, B), or None for h3 without `keep_h3`."""
+    K, A, H = w4.shape
+    rows, B = x.shape
+    if x.dtype not in (torch.float32, torch.bfloat16):
+        raise ValueError(f"x must be float32 or bfloat16, got {x.dtype}")
+    _flat(x, x.dtype, K * H * B, "x")
+    _flat(b3, torch.float32, K * H, "b3")
+    _flat(b4, torch.float32, K * A, "b4")
+    _flat(w4, torch.float32, K * A * H, "w4")
+    act = torch.empty(K, A, B)
+    h3 = torch.empty(K * H, B) if keep_h3 else None
+    bf16 = x.dtype == torch.bfloat16
+    _lib.actor_out_forward(K, H, A, B, None if bf16 else x.data_ptr(), x.data_ptr() if bf16 else None,
+                           b3.data_ptr(), w4.data_ptr(), b4.data_ptr(), _ptr(h3), act.data_ptr(), _threads(K))
+    return act, h3
 
 
-def tanh_grad_bf16(g: torch.Tensor, h: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """For g, h (rows, cols) float32 with h = tanh(x): (`(g * (1 - h^2)).to(bfloat16)`, its row
-    sums in float32), in one pass."""
-    rows, cols = g.shape
-    _flat(g, torch.float32, rows * cols, "g")
-    _flat(h, torch.float32, rows * cols, "h")
-    out, row_sum = torch.empty(rows, cols, dtype=torch.bfloat16), torch.empty(rows)
-    _lib.tanh_grad_bf16(rows, cols, g.data_ptr(), h.data_ptr(), out.data_ptr(), row_sum.data_ptr(),
-                        torch.get_num_threads())
-    return out, row_sum
+def actor_out_backward(g_act: torch.Tensor, act: torch.Tensor, h3: torch.Tensor, w4: torch.Tensor,
+                       dtype: torch.dtype = torch.float32):
+    """The gradients of `sum(g_act * act)` through `actor_out_forward`'s layers 4 and 3, in one
+    pass: (g3, db3, dw4, db4) with the layer-3 gradient g3 = `((w4^T g_out) * (1 - h3^2))`
+    (K*H, B) in `dtype` (float32, or bfloat16 for bf16 products), its row sums db3 (K*H,), dw4
+    (K, A, H) and db4 (K, A) in float32, where g_out = g_act (1 - act^2). g_act, act (K, A, B),
+    h3 (K*H, B), w4 (K, A, H) float32."""
+    K, A, H = w4.shape
+    B = act.shape[-1]
+    if dtype not in (torch.float32, torch.bfloat16):
+        raise ValueError(f"dtype must be float32 or bfloat16, got {dtype}")
+    _flat(g_act, torch.float32, K * A * B, "g_act")
+    _flat(act, torch.float32, K * A * B, "act")
+    _flat(h3, torch.float32, K * H * B, "h3")
+    _flat(w4, torch.float32, K * A * H, "w4")
+    g3 = torch.empty(K * H, B, dtype=dtype)
+    db3, dw4, db4 = torch.empty(K * H), torch.empty(K, A, H), torch.empty(K, A)
+    g_out = torch.empty(K, A, B)
+    bf16 = dtype == torch.bfloat16
+    _lib.actor_out_backward(K, H, A, B, g_act.data_ptr(), act.data_ptr(), h3.data_ptr(), w4.data_ptr(),
+                            g_out.data_ptr(), db4.data_ptr(), dw4.data_ptr(), None if bf16 else g3.data_ptr(),
+                            g3.data_ptr() if bf16 else None, db3.data_ptr(), _threads(K))
+    return g3, db3, dw4, db4

@@ -234,23 +234,24 @@ def actor_heads_forward(h2, w3, b3, w4, b4, dtype=None, w3_lowp=None):
     dh2, dW3) take bf16 copies of W3, h2 and the layer-3 gradient and return bf16, promoted to
     float32 at once (bias, tanh and everything after stay float32). On this project's AMX CPU
     each product ran 2-7x faster than in float32 (docs/performance.md). `w3_lowp`, W3 already
-    in `dtype` (the learner's shadow), saves converting it here."""
+    in `dtype` (the learner's shadow), saves converting it here. On float32 CPU tensors with the
+    C kernels, everything after the product is one pass (`kernels.actor_out_forward`)."""
     K, H = b3.shape
     w3_flat = w3.reshape(K * H, -1)
-    if dtype is None or dtype == w3.dtype:
-        # One wide matmul for all heads (they all read h2): (K*H, H) x (H, B).
-        h3 = torch.addmm(b3.reshape(K * H, 1), w3_flat, h2.t()).tanh_()
-    else:
+    if dtype is not None and dtype != w3.dtype:
         w3_flat = w3_flat.to(dtype) if w3_lowp is None else w3_lowp.view(K * H, -1)
         h2 = h2.to(dtype)
-        product = torch.mm(w3_flat, h2.t())
-        if dtype == torch.bfloat16 and kernels.usable(b3):
-            h3 = kernels.bias_tanh_bf16(product, b3.reshape(K * H))  # one pass instead of three
-        else:
-            h3 = torch.add(product, b3.reshape(K * H, 1)).tanh_()  # float32
+    if w3_flat.dtype in (torch.float32, torch.bfloat16) and kernels.usable(b3, w4, b4, action_size=w4.shape[1]):
+        # One wide matmul for all heads (they all read h2): (K*H, H) x (H, B); then one pass.
+        act, h3 = kernels.actor_out_forward(torch.mm(w3_flat, h2.t()), b3.reshape(K * H), w4, b4)
+        return act, (h2, w3_flat, w4, h3.view(K, H, -1), act)  # h2, W3 in the products' dtype
+    if w3_flat.dtype == b3.dtype:
+        h3 = torch.addmm(b3.reshape(K * H, 1), w3_flat, h2.t()).tanh_()
+    else:
+        h3 = torch.add(torch.mm(w3_flat, h2.t()), b3.reshape(K * H, 1)).tanh_()  # float32
     h3 = h3.view(K, H, -1)
     act = torch.baddbmm(b4.unsqueeze(2), w4, h3).tanh_()  # (K, A, H) x (K, H, B)
-    return act, (h2, w3_flat, w4, h3, act)  # h2, W3 in the products' dtype
+    return act, (h2, w3_flat, w4, h3, act)
 
 
 def actor_heads_backward(saved, g_act, need=(True,) * 5, lowp_grad=False):
@@ -259,33 +260,27 @@ def actor_heads_backward(saved, g_act, need=(True,) * 5, lowp_grad=False):
     is left in the reduced dtype of its product (if there was one)."""
     h2, w3_flat, w4, h3, act = saved
     K, H, B = h3.shape
-    g_out = torch.ops.aten.tanh_backward(g_act, act)  # (K, A, B)
-    dw4 = torch.bmm(g_out, h3.transpose(1, 2)) if need[3] else None
-    db4 = g_out.sum(2) if need[4] else None
-    g3 = torch.bmm(w4.transpose(1, 2), g_out)  # (K, H, B)
-    if w3_flat.dtype == g3.dtype:
-        torch.ops.aten.tanh_backward.grad_input(g3, h3, grad_input=g3)
-        g3 = g3.view(K * H, B)
-        db3 = g3.sum(1).view(K, H) if need[2] else None
-        dh2 = torch.mm(g3.t(), w3_flat) if need[0] else None
-        dw3 = torch.mm(g3, h2).view(K, H, -1) if need[1] else None
-        return dh2, dw3, db3, dw4, db4
-    # The products in the reduced dtype, dh2 promoted back at once (dW3 too unless lowp_grad).
-    if w3_flat.dtype == torch.bfloat16 and kernels.usable(g3, h3):
-        # The tanh gradient, its bf16 copy and the bias gradient in one pass.
-        g3_mm, db3 = kernels.tanh_grad_bf16(g3.view(K * H, B), h3.view(K * H, B))
+    if w3_flat.dtype in (torch.float32, torch.bfloat16) and kernels.usable(g_act, h3, act, w4,
+                                                                           action_size=w4.shape[1]):
+        # Everything between the actions' gradient and the two products in one pass.
+        g3_mm, db3, dw4, db4 = kernels.actor_out_backward(g_act.contiguous(), act, h3.view(K * H, B), w4,
+                                                          w3_flat.dtype)
         db3 = db3.view(K, H)
+        g3 = h3  # the float32 dtype the products' results return to
     else:
+        g_out = torch.ops.aten.tanh_backward(g_act, act)  # (K, A, B)
+        dw4 = torch.bmm(g_out, h3.transpose(1, 2))
+        db4 = g_out.sum(2)
+        g3 = torch.bmm(w4.transpose(1, 2), g_out)  # (K, H, B)
         torch.ops.aten.tanh_backward.grad_input(g3, h3, grad_input=g3)
         g3 = g3.view(K * H, B)
         db3 = g3.sum(1).view(K, H)
-        g3_mm = g3.to(w3_flat.dtype)
-    db3 = db3 if need[2] else None
+        g3_mm = g3.to(w3_flat.dtype)  # no copy in float32
     dh2 = torch.mm(g3_mm.t(), w3_flat).to(g3.dtype) if need[0] else None
     dw3 = torch.mm(g3_mm, h2).view(K, H, -1) if need[1] else None
     if dw3 is not None and not lowp_grad:
         dw3 = dw3.to(g3.dtype)
-    return dh2, dw3, db3, dw4, db4
+    return dh2, dw3, db3 if need[2] else None, dw4 if need[3] else None, db4 if need[4] else None
 
 
 class _ActorHeads(torch.autograd.Function):
