@@ -1,6 +1,7 @@
 """The fused CPU kernels, compiled on first use: the critic's per-head part (`critic_heads.c`)
 and the fused elementwise passes (`fused_passes.c`: the optimiser step with the soft update, and
-two passes of the bfloat16 path; see its header).
+the actor's per-head layers 3-4 after their layer-3 product, forward and backward; see its
+header).
 
 Why the critic kernel: at K = 43 the critic's per-head tensors (K, 400, B) do not fit in the L2
 cache, and the plain torch path makes about ten passes over them per update (the addmm of the
