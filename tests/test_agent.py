@@ -212,16 +212,16 @@ def test_critic_loss_gradient_is_td_error():
 def test_loss_gradients_match_autograd():
     """The losses' hand-written gradients (the learner's) equal autograd's through
     `critic_loss` and `actor_loss`, with a terminal transition in the batch."""
-    from iu.agent.losses import actor_loss_grad, critic_loss_and_grad
+    from iu.agent.losses import actor_loss_grad, td_loss, td_loss_grad, td_target
 
     g = _gen(6)
     q = torch.randn(5, 3, generator=g, dtype=torch.float64, requires_grad=True)
     r, q_next = torch.rand(5, 3, generator=g, dtype=torch.float64), torch.randn(5, 3, generator=g, dtype=torch.float64)
     mask = torch.tensor([1.0, 0.0, 1.0, 1.0, 1.0], dtype=torch.float64)
     loss = critic_loss(q, r, q_next, mask, 0.9)
-    got_loss, got_grad = critic_loss_and_grad(q.detach(), r, q_next, mask, 0.9)
-    torch.testing.assert_close(got_loss, loss.detach())
-    torch.testing.assert_close(got_grad, torch.autograd.grad(loss, q)[0])
+    y = td_target(r, q_next, mask, 0.9)
+    torch.testing.assert_close(td_loss(q.detach(), y), loss.detach())
+    torch.testing.assert_close(td_loss_grad(q.detach(), y), torch.autograd.grad(loss, q)[0])
     loss = actor_loss(q)
     got_grad = actor_loss_grad(5, 3, dtype=torch.float64)
     torch.testing.assert_close(got_grad, torch.autograd.grad(loss, q)[0])

@@ -83,6 +83,34 @@ def test_value_and_action_grad_in_one_pass_matches_torch_path(form, per_head, th
         torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-5 * y.abs().max().item())
 
 
+@pytest.mark.parametrize("threads", [1, 2])
+@pytest.mark.parametrize("form", ["preactivation", "additive"])
+@pytest.mark.parametrize("K,H,A,B", [(1, 8, 1, 1), (5, 40, 2, 37), (3, 16, 8, 300)])
+def test_td_step_in_one_pass_matches_the_torch_path(form, threads, K, H, A, B):
+    """`Critic.td_step` (in the pre-activation form one kernel pass: forward, the loss gradient
+    and the backward pass from the kept hidden layer; B = 300 spans two column chunks) against
+    the torch path's forward, `td_loss_grad` and backward."""
+    torch.set_num_threads(threads)
+    g = torch.Generator().manual_seed(K * 10 + B)
+    critic = Critic(6, A, K, H, form, generator=g)
+    with torch.no_grad():
+        critic.v.mul_(50)  # so that tanh saturates for some units
+    obs = torch.randn(B, 6, generator=g)
+    action = torch.rand(B, A, generator=g) * 2 - 1
+    y = torch.randn(B, K, generator=g)
+    outs = {}
+    with torch.no_grad():
+        for fused in (True, False):
+            with kernels.use_kernels(fused):
+                outs[fused] = critic.td_step(obs, action, y)
+    torch.testing.assert_close(outs[True][0], outs[False][0], rtol=1e-5, atol=1e-5)
+    assert outs[True][1].keys() == outs[False][1].keys()
+    for name, want in outs[False][1].items():
+        got = outs[True][1][name]
+        assert got.shape == want.shape, name
+        torch.testing.assert_close(got, want, rtol=1e-5, atol=1e-5 * want.abs().max().item(), msg=name)
+
+
 def test_fast_tanh_is_tanh():
     """The kernel's tanh (a rational approximation) over the whole float range, via Q of one
     unit with v = 1, d = 0: Q = tanh(z)."""

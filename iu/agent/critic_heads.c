@@ -54,32 +54,17 @@ static inline float fast_tanh(float x) {
 
 static const float ZEROS[CHUNK]; /* the trunk of the additive form, where z is added outside */
 
-/* One head's pass over batch columns [0, n): the hidden unit t_b = tanh(c + z_b + u . a_b),
- * then either the forward accumulation q_b += v t_b (g NULL), or every gradient of the
- * backward pass (and q_b += v t_b where q is not NULL). Inlined for each small action size A
- * (the switch below), so the compiler unrolls the loops over A; every loop over b vectorises
- * (the test of q inside the backward loop is the same for a whole call; the fused actor step
- * that sets it measured faster than a forward and a backward pass, docs/performance.md). */
-static inline __attribute__((always_inline)) void head_pass(
-    const int A, int n, int B, float c, float v, const float *z, const float *u, const float *a,
-    float *q, const float *g, float *dz, float *du, float *dc, float *dv, float *da) {
-    if (!g) {
-        for (int b = 0; b < n; b++) {
-            float x = c + z[b];
-            for (int j = 0; j < A; j++) x += u[j] * a[(size_t)j * B + b];
-            q[b] += v * fast_tanh(x);
-        }
-        return;
-    }
+/* One head's gradients over batch columns [0, n) from its hidden unit t_b (already computed):
+ * dv += sum_b g_b t_b, dc += sum_b p_b, du_j += sum_b p_b a_jb, dz_b += p_b, da_jb += u_j p_b
+ * with p_b = g_b v (1 - t_b^2); any output may be NULL. */
+static inline __attribute__((always_inline)) void head_grads(
+    const int A, int n, int B, float v, const float *t, const float *u, const float *a,
+    const float *g, float *dz, float *du, float *dc, float *dv, float *da) {
     float p[CHUNK];
     float sv = 0.0f, sc = 0.0f;
     for (int b = 0; b < n; b++) {
-        float x = c + z[b];
-        for (int j = 0; j < A; j++) x += u[j] * a[(size_t)j * B + b];
-        const float t = fast_tanh(x);
-        if (q) q[b] += v * t;
-        sv += g[b] * t;
-        const float pb = g[b] * v * (1.0f - t * t);
+        sv += g[b] * t[b];
+        const float pb = g[b] * v * (1.0f - t[b] * t[b]);
         sc += pb;
         p[b] = pb;
     }
@@ -102,18 +87,41 @@ static inline __attribute__((always_inline)) void head_pass(
         }
 }
 
-#define DISPATCH(A, ...)                                          \
+/* One head's pass over batch columns [0, n): the hidden unit t_b = tanh(c + z_b + u . a_b),
+ * kept in t_out where it is not NULL, then either the forward accumulation q_b += v t_b (g
+ * NULL), or every gradient of the backward pass (head_grads; and q_b += v t_b where q is not
+ * NULL). Inlined for each small action size A (the switch below), so the compiler unrolls the
+ * loops over A; every loop over b vectorises (the tests of q and t_out inside a loop are the
+ * same for a whole call; the fused actor step that sets q measured faster than a forward and a
+ * backward pass, docs/performance.md). */
+static inline __attribute__((always_inline)) void head_pass(
+    const int A, int n, int B, float c, float v, const float *z, const float *u, const float *a,
+    float *q, const float *g, float *dz, float *du, float *dc, float *dv, float *da, float *t_out) {
+    float t_local[CHUNK];
+    float *t = t_out ? t_out : t_local;
+    for (int b = 0; b < n; b++) {
+        float x = c + z[b];
+        for (int j = 0; j < A; j++) x += u[j] * a[(size_t)j * B + b];
+        t[b] = fast_tanh(x);
+    }
+    if (q)
+        for (int b = 0; b < n; b++) q[b] += v * t[b];
+    if (g) head_grads(A, n, B, v, t, u, a, g, dz, du, dc, dv, da);
+}
+
+#define DISPATCH_TO(F, A, ...)                                    \
     switch (A) {                                                  \
-    case 1: head_pass(1, __VA_ARGS__); break;                     \
-    case 2: head_pass(2, __VA_ARGS__); break;                     \
-    case 3: head_pass(3, __VA_ARGS__); break;                     \
-    case 4: head_pass(4, __VA_ARGS__); break;                     \
-    case 5: head_pass(5, __VA_ARGS__); break;                     \
-    case 6: head_pass(6, __VA_ARGS__); break;                     \
-    case 7: head_pass(7, __VA_ARGS__); break;                     \
-    case 8: head_pass(8, __VA_ARGS__); break;                     \
+    case 1: F(1, __VA_ARGS__); break;                             \
+    case 2: F(2, __VA_ARGS__); break;                             \
+    case 3: F(3, __VA_ARGS__); break;                             \
+    case 4: F(4, __VA_ARGS__); break;                             \
+    case 5: F(5, __VA_ARGS__); break;                             \
+    case 6: F(6, __VA_ARGS__); break;                             \
+    case 7: F(7, __VA_ARGS__); break;                             \
+    case 8: F(8, __VA_ARGS__); break;                             \
     default: break;                                               \
     }
+#define DISPATCH(A, ...) DISPATCH_TO(head_pass, A, __VA_ARGS__)
 
 /* Returns 0, or -1 for an action size this kernel does not handle (A > 8). */
 int critic_heads_forward(int K, int H, int A, int B, const float *z_t, const float *a,
@@ -131,7 +139,7 @@ int critic_heads_forward(int K, int H, int A, int B, const float *z_t, const flo
             for (int h = 0; h < H; h++) {
                 const size_t kh = (size_t)k * H + h;
                 DISPATCH(A, n, B, c[kh], v[kh], z_t ? z_t + (size_t)h * B + b0 : ZEROS, u + kh * A,
-                         ak + b0, qk + b0, NULL, NULL, NULL, NULL, NULL, NULL)
+                         ak + b0, qk + b0, NULL, NULL, NULL, NULL, NULL, NULL, NULL)
             }
         }
     }
@@ -174,7 +182,57 @@ int critic_heads_backward(int K, int H, int A, int B, const float *z_t, const fl
                 DISPATCH(A, n, B, c[kh], v[kh], z_t ? z_t + (size_t)h * B + b0 : ZEROS, u + kh * A,
                          ak + b0, qk ? qk + b0 : NULL, gk + b0, dz_t ? dz_t + (size_t)h * B + b0 : NULL,
                          du ? du + kh * A : NULL, dc ? dc + kh : NULL, dv ? dv + kh : NULL,
-                         dak ? dak + b0 : NULL)
+                         dak ? dak + b0 : NULL, NULL)
+            }
+        }
+    }
+    return 0;
+}
+
+/* The scratch columns per thread of critic_heads_td_step: its hidden layer for min(B, CHUNK)
+ * columns, (H, min(B, CHUNK)) floats a thread. */
+int critic_chunk(void) { return CHUNK; }
+
+/* The critic step in one call, for the replayed action a (A, B) shared by the heads: Q (K, B)
+ * into q; the gradient of the mean squared TD error wrt Q, g = scale (Q - y) (y (K, B) the TD
+ * targets, scale = 2/B: losses.td_loss_grad), into g; then the gradients of sum_kb g_kb Q_kb as
+ * critic_heads_backward (dz_t per-thread accumulators, du, dc, dv), read from the hidden layer
+ * that the forward part kept in `scratch` (threads x H x min(B, CHUNK) floats: L2-sized)
+ * instead of recomputing it. Returns 0, or -1 for A > 8. */
+int critic_heads_td_step(int K, int H, int A, int B, const float *z_t, const float *a,
+                         const float *u, const float *c, const float *v, const float *d,
+                         const float *y, float scale, float *q, float *g, float *dz_all,
+                         float *du, float *dc, float *dv, float *scratch, int threads) {
+    if (A < 1 || A > 8) return -1;
+    const int cols = B < CHUNK ? B : CHUNK;
+    (void)threads;
+#pragma omp parallel for schedule(static) num_threads(threads)
+    for (int k = 0; k < K; k++) {
+        const int i = thread_index();
+        float *t = scratch + (size_t)i * H * cols;
+        float *dz_t = dz_all ? dz_all + (size_t)i * H * B : NULL;
+        float *qk = q + (size_t)k * B, *gk = g + (size_t)k * B;
+        const float *yk = y + (size_t)k * B;
+        for (int h = 0; h < H; h++) {
+            const size_t kh = (size_t)k * H + h;
+            dv[kh] = 0.0f;
+            dc[kh] = 0.0f;
+            for (int j = 0; j < A; j++) du[kh * A + j] = 0.0f;
+        }
+        for (int b0 = 0; b0 < B; b0 += CHUNK) {
+            const int n = B - b0 < CHUNK ? B - b0 : CHUNK;
+            for (int b = 0; b < n; b++) qk[b0 + b] = d[k];
+            for (int h = 0; h < H; h++) {
+                const size_t kh = (size_t)k * H + h;
+                DISPATCH(A, n, B, c[kh], v[kh], z_t ? z_t + (size_t)h * B + b0 : ZEROS, u + kh * A,
+                         a + b0, qk + b0, NULL, NULL, NULL, NULL, NULL, NULL, t + (size_t)h * cols)
+            }
+            for (int b = 0; b < n; b++) gk[b0 + b] = scale * (qk[b0 + b] - yk[b0 + b]);
+            for (int h = 0; h < H; h++) {
+                const size_t kh = (size_t)k * H + h;
+                DISPATCH_TO(head_grads, A, n, B, v[kh], t + (size_t)h * cols, u + kh * A, a + b0,
+                            gk + b0, dz_t ? dz_t + (size_t)h * B + b0 : NULL, du + kh * A, dc + kh,
+                            dv + kh, NULL)
             }
         }
     }

@@ -99,6 +99,11 @@ def _build() -> ctypes.CDLL:
     lib.critic_heads_backward.argtypes = [_I, _I, _I, _I, _P, _P, _I, _P, _P, _P, _P, _P, _P,
                                           _P, _P, _P, _P, _P, _I]
     lib.critic_heads_backward.restype = _I
+    lib.critic_heads_td_step.argtypes = [_I, _I, _I, _I, _P, _P, _P, _P, _P, _P, _P, ctypes.c_float, _P, _P,
+                                         _P, _P, _P, _P, _P, _I]
+    lib.critic_heads_td_step.restype = _I
+    lib.critic_chunk.argtypes = []
+    lib.critic_chunk.restype = _I
     _D, _L = ctypes.c_double, ctypes.c_long
     lib.adam_soft_update.argtypes = [_I, _P, _P, _P, _P, _P, _P, _D, _P, _P, _D, _D, _D, _P, _P, _D, _P, _I]
     lib.adam_soft_update.restype = None
@@ -202,6 +207,28 @@ def critic_backward(z_t: torch.Tensor | None, a: torch.Tensor, u: torch.Tensor, 
     if da is not None and not per_head:
         da = da[0] if n == 1 else da.sum(0)
     return q, dz, du, dc, dv, da
+
+
+def critic_td_step(z_t: torch.Tensor | None, a: torch.Tensor, u: torch.Tensor, c: torch.Tensor,
+                   v: torch.Tensor, d: torch.Tensor, y: torch.Tensor, scale: float):
+    """The critic step in one pass: Q (K, B) at the shared action a (A, B), the loss gradient
+    g = scale (Q - y) (K, B) for TD targets y (K, B), and the gradients of `sum(g * Q)` wrt z_t,
+    u, c and v (the hidden layer's part of dv), as `critic_backward` would return them from g,
+    without recomputing the hidden layer. Returns (q, g, dz, du, dc, dv); all contiguous float32."""
+    K, H, A = u.shape
+    B = a.shape[-1]
+    n = _threads(K)
+    q, g = torch.empty(K, B), torch.empty(K, B)
+    dz = torch.zeros(n, H, B) if z_t is not None else None
+    du, dc, dv = torch.empty(K, H, A), torch.empty(K, H), torch.empty(K, H)
+    scratch = torch.empty(n, H, min(B, _lib.critic_chunk()))
+    _check(_lib.critic_heads_td_step(K, H, A, B, _ptr(z_t), a.data_ptr(), u.data_ptr(), c.data_ptr(),
+                                     v.data_ptr(), d.data_ptr(), y.data_ptr(), float(scale), q.data_ptr(),
+                                     g.data_ptr(), _ptr(dz), du.data_ptr(), dc.data_ptr(), dv.data_ptr(),
+                                     scratch.data_ptr(), n), A)
+    if dz is not None:
+        dz = dz[0] if n == 1 else dz.sum(0)
+    return q, g, dz, du, dc, dv
 
 
 def _flat(t: torch.Tensor, dtype: torch.dtype, n: int, name: str) -> None:

@@ -13,7 +13,7 @@ import torch
 
 from iu.agent import kernels
 from iu.agent.config import AgentConfig
-from iu.agent.losses import actor_loss, actor_loss_grad, critic_loss_and_grad
+from iu.agent.losses import actor_loss, actor_loss_grad, td_loss, td_target
 from iu.agent.networks import Actor, Critic
 from iu.agent.replay import Batch
 
@@ -291,9 +291,10 @@ class Learner:
             next_obs, s.target_actor.forward_train(next_obs, self._target_w3_shadow)[0])[0]
 
         # Critic step (eq. 2-3): every head at the same replayed action a_j.
-        q, saved = s.critic.forward_train(obs, action)
-        c_loss, g_q = critic_loss_and_grad(q, rewards, next_q, 1.0 - terminal, cfg.gamma)
-        self._critic_step.step(s.critic.backward(saved, g_q))  # and its soft target update
+        y = td_target(rewards, next_q, 1.0 - terminal, cfg.gamma)
+        q, critic_grads = s.critic.td_step(obs, action, y)
+        c_loss = td_loss(q, y)
+        self._critic_step.step(critic_grads)  # and its soft target update
 
         # Actor step (eq. 4) through the updated critic (Lillicrap's Algorithm 1 order): every
         # head's critic at that head's own action; the gradient reaches the actor through the

@@ -19,18 +19,24 @@ def td_target(rewards: torch.Tensor, next_q_target: torch.Tensor, discount_mask:
     return rewards + gamma * discount_mask.reshape(-1, 1) * next_q_target
 
 
+def td_loss(q: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """`(1/B) sum_j sum_i (y_j^i - Q_i(s_j, a_j))^2` (eq. 2-3) for TD targets `y` (B, K)
+    (`td_target`; no gradient flows into them)."""
+    # eq. 2: delta_j^i = y_j^i - Q_i(s_j, a_j)
+    delta = y.detach() - q
+    # eq. 3: w <- w + alpha sum_j sum_i delta_j^i grad_w Q_i, the descent direction of this loss
+    return delta.square().sum(dim=1).mean()
+
+
 def critic_loss(q: torch.Tensor, rewards: torch.Tensor, next_q_target: torch.Tensor,
                 discount_mask: torch.Tensor, gamma: float) -> torch.Tensor:
-    """`(1/B) sum_j sum_i (delta_j^i)^2` (eq. 2-3).
+    """`(1/B) sum_j sum_i (delta_j^i)^2` (eq. 2-3): `td_loss` at the targets `td_target`.
 
     `q` (B, K) is every head's critic at the same replayed action `Q_i(s_j, a_j)`; `rewards`
     (B, K) holds head i's own reward in column i; `next_q_target` (B, K) is
     `Q'_i(s_{j+1}, mu'_i(s_{j+1}))` from the target networks (no gradient flows into it).
     """
-    # eq. 2: delta_j^i = r_j^i + gamma Q'_i(s_{j+1}, mu'_i(s_{j+1})) - Q_i(s_j, a_j)
-    delta = td_target(rewards, next_q_target.detach(), discount_mask, gamma) - q
-    # eq. 3: w <- w + alpha sum_j sum_i delta_j^i grad_w Q_i, the descent direction of this loss
-    return delta.square().sum(dim=1).mean()
+    return td_loss(q, td_target(rewards, next_q_target.detach(), discount_mask, gamma))
 
 
 def actor_loss(q_at_own_actions: torch.Tensor) -> torch.Tensor:
@@ -43,17 +49,11 @@ def actor_loss(q_at_own_actions: torch.Tensor) -> torch.Tensor:
     return -q_at_own_actions.sum(dim=1).mean()
 
 
-def critic_loss_and_grad(q: torch.Tensor, rewards: torch.Tensor, next_q_target: torch.Tensor,
-                         discount_mask: torch.Tensor, gamma: float) -> tuple[torch.Tensor, torch.Tensor]:
-    """`critic_loss` and its gradient wrt `q`, `-(2/B) delta` (eq. 3's step is along
-    `delta_j^i grad_w Q_i`), for the learner's hand-written backward pass. The same arithmetic
-    as `td_target` and `critic_loss` in fewer tensor operations (each costs microseconds inside
-    an update; the tests hold the two equal)."""
-    B = q.shape[0]
-    # eq. 2: delta_j^i = r_j^i + gamma m_j Q'_i(s_{j+1}, mu'_i(s_{j+1})) - Q_i(s_j, a_j)
-    delta = torch.addcmul(rewards, discount_mask.reshape(-1, 1), next_q_target, value=gamma).sub_(q)
-    flat = delta.reshape(-1)
-    return torch.dot(flat, flat).div_(B), delta.mul_(-2.0 / B)
+def td_loss_grad(q: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """The gradient of `td_loss` wrt `q`, `-(2/B) delta = (2/B) (q - y)` (B, K) (eq. 3's step is
+    along `delta_j^i grad_w Q_i`), for the learner's hand-written backward pass (the critic's C
+    kernel computes the same expression, `scale (Q - y)` with scale 2/B)."""
+    return torch.sub(q, y).mul_(2.0 / q.shape[0])
 
 
 def actor_loss_grad(batch_size: int, num_heads: int, **tensor_kw) -> torch.Tensor:

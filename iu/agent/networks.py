@@ -18,6 +18,7 @@ from torch import nn
 import torch.nn.functional as F
 
 from iu.agent import kernels
+from iu.agent.losses import td_loss_grad
 
 FINAL_INIT = 3e-3
 
@@ -194,7 +195,10 @@ class Critic(nn.Module):
         pass of `forward_train`; gq (B, K))."""
         obs, h1, z, heads = saved
         dz, _, du, dc, dv, dd = critic_heads_backward(heads, gq, (True, False, True, True, True, True))
-        grads = {"u": du, "c": dc, "v": dv, "d": dd}
+        return self._trunk_backward(obs, h1, z, dz, {"u": du, "c": dc, "v": dv, "d": dd})
+
+    def _trunk_backward(self, obs, h1, z, dz, grads: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """`grads` with the trunk's gradients added, from dz (B, H), the gradient wrt `z`."""
         if self.form == "additive":
             dz = torch.ops.aten.tanh_backward(dz, z)
             grads["b2"] = dz.sum(0)
@@ -202,6 +206,24 @@ class Critic(nn.Module):
         g1 = torch.ops.aten.tanh_backward(torch.mm(dz, self.w2), h1)
         grads["w1"], grads["b1"] = torch.mm(g1.t(), obs), g1.sum(0)
         return grads
+
+    def td_step(self, obs: torch.Tensor, action: torch.Tensor,
+                y: torch.Tensor) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """The critic step's Q (B, K) at the replayed action (B, A) and the gradients of
+        `losses.td_loss(Q, y)` (eq. 2-3) for the TD targets y (B, K) wrt every parameter, by
+        name: `forward_train`, `td_loss_grad` and `backward`, which in the pre-activation form
+        on the C kernel are one pass that keeps the hidden layer instead of recomputing it. Call
+        under `torch.no_grad()`."""
+        K, H, A = self.u.shape
+        if self.form == "preactivation" and kernels.usable(obs, action, y, self.u, action_size=A):
+            h1, z = self._trunk_train(obs)
+            z_t, a_t = _kernel_layout(z, action, False)
+            q, g, dz_t, du, dc, dv = kernels.critic_td_step(z_t, a_t, self.u, self.c, self.v, self.d,
+                                                            y.t().contiguous(), 2.0 / obs.shape[0])
+            grads = {"u": du, "c": dc, "v": dv, "d": g.sum(1)}
+            return q.t(), self._trunk_backward(obs, h1, z, dz_t.t(), grads)
+        q, saved = self.forward_train(obs, action)
+        return q, self.backward(saved, td_loss_grad(q, y))
 
     def value_and_action_grad(self, obs: torch.Tensor, action: torch.Tensor,
                               gq: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
