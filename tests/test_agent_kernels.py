@@ -322,7 +322,7 @@ def test_fused_kernels_name_a_bad_argument():
     x, b3, w4, b4, g_act = _actor_out_case(2, 2, 8)
     with pytest.raises(ValueError, match="b3 must be"):
         kernels.actor_out_forward(x, b3[:-1], w4, b4)
-    with pytest.raises(ValueError, match="x must be float32 or bfloat16"):
+    with pytest.raises(ValueError, match="x must be a 2-D float32 or bfloat16"):
         kernels.actor_out_forward(x.double(), b3, w4, b4)
     act, h3 = kernels.actor_out_forward(x, b3, w4, b4)
     with pytest.raises(ValueError, match="g_act must be"):

@@ -320,9 +320,9 @@ def actor_out_forward(x: torch.Tensor, b3: torch.Tensor, w4: torch.Tensor, b4: t
     in one pass (tanh within a few float ulps of torch's). b3 (K*H,), w4 (K, A, H), b4 (K, A)
     float32. Returns act (K, A, B) and h3 (K*H, B), or None for h3 without `keep_h3`."""
     K, A, H = w4.shape
-    rows, B = x.shape
-    if x.dtype not in (torch.float32, torch.bfloat16):
-        raise ValueError(f"x must be float32 or bfloat16, got {x.dtype}")
+    if x.dim() != 2 or x.dtype not in (torch.float32, torch.bfloat16):
+        raise ValueError(f"x must be a 2-D float32 or bfloat16 tensor, got {x.dtype} {tuple(x.shape)}")
+    B = x.shape[1]
     _flat(x, x.dtype, K * H * B, "x")
     _flat(b3, torch.float32, K * H, "b3")
     _flat(b4, torch.float32, K * A, "b4")

@@ -214,8 +214,7 @@ class Critic(nn.Module):
         name: `forward_train`, `td_loss_grad` and `backward`, which in the pre-activation form
         on the C kernel are one pass that keeps the hidden layer instead of recomputing it. Call
         under `torch.no_grad()`."""
-        K, H, A = self.u.shape
-        if self.form == "preactivation" and kernels.usable(obs, action, y, self.u, action_size=A):
+        if self.form == "preactivation" and kernels.usable(obs, action, y, self.u, action_size=self.u.shape[2]):
             h1, z = self._trunk_train(obs)
             z_t, a_t = _kernel_layout(z, action, False)
             q, g, dz_t, du, dc, dv = kernels.critic_td_step(z_t, a_t, self.u, self.c, self.v, self.d,
@@ -288,7 +287,6 @@ def actor_heads_backward(saved, g_act, need=(True,) * 5, lowp_grad=False):
         g3_mm, db3, dw4, db4 = kernels.actor_out_backward(g_act.contiguous(), act, h3.view(K * H, B), w4,
                                                           w3_flat.dtype)
         db3 = db3.view(K, H)
-        g3 = h3  # the float32 dtype the products' results return to
     else:
         g_out = torch.ops.aten.tanh_backward(g_act, act)  # (K, A, B)
         dw4 = torch.bmm(g_out, h3.transpose(1, 2))
@@ -298,10 +296,11 @@ def actor_heads_backward(saved, g_act, need=(True,) * 5, lowp_grad=False):
         g3 = g3.view(K * H, B)
         db3 = g3.sum(1).view(K, H)
         g3_mm = g3.to(w3_flat.dtype)  # no copy in float32
-    dh2 = torch.mm(g3_mm.t(), w3_flat).to(g3.dtype) if need[0] else None
+    # The products in W3's dtype; dh2 back in the parameters' dtype at once (dW3 too unless lowp_grad).
+    dh2 = torch.mm(g3_mm.t(), w3_flat).to(h3.dtype) if need[0] else None
     dw3 = torch.mm(g3_mm, h2).view(K, H, -1) if need[1] else None
     if dw3 is not None and not lowp_grad:
-        dw3 = dw3.to(g3.dtype)
+        dw3 = dw3.to(h3.dtype)
     return dh2, dw3, db3 if need[2] else None, dw4 if need[3] else None, db4 if need[4] else None
 
 
