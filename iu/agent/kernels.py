@@ -136,7 +136,7 @@ def usable(*tensors: torch.Tensor, action_size: int = 0) -> bool:
     critic kernel) of at most MAX_ACTION, the kernels built and not switched off by
     `use_kernels(False)`."""
     return (_enabled and action_size <= MAX_ACTION
-            and all(t.device.type == "cpu" and t.dtype == torch.float32 for t in tensors)
+            and all(t.is_cpu and t.dtype == torch.float32 for t in tensors)
             and available())
 
 
