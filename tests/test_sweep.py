@@ -122,6 +122,24 @@ def test_sweep_skips_finished_runs(tmp_path: Path) -> None:
     assert snapshot(tmp_path, NAMES) == before
 
 
+def test_manifest_keeps_every_call(tmp_path: Path) -> None:
+    """A second call with other arguments (here one more task count) describes itself in
+    sweep.json and keeps the first call's config and runs under `earlier_calls`."""
+    run_sweep(small(tmp_path, tasks=[1, 6]), progress=False, train_fn=fake_train)
+    first = json.loads((tmp_path / "sweep.json").read_text())
+    assert first["earlier_calls"] == []
+    run_sweep(small(tmp_path), progress=False, train_fn=fake_train)
+    manifest = json.loads((tmp_path / "sweep.json").read_text())
+    assert manifest["runs"] == NAMES and manifest["config"]["tasks"] == [1, 6, 18]
+    assert [c["config"]["tasks"] for c in manifest["earlier_calls"]] == [[1, 6]]
+    assert manifest["earlier_calls"][0]["runs"] == first["runs"]
+    assert manifest["earlier_calls"][0]["started"] == first["started"]
+    assert manifest["earlier_calls"][0]["finished"] == first["finished"]
+    (tmp_path / "sweep.json").write_text("{not json")  # an unreadable manifest is replaced
+    run_sweep(small(tmp_path), progress=False, train_fn=fake_train)
+    assert json.loads((tmp_path / "sweep.json").read_text())["earlier_calls"] == []
+
+
 def test_monkeypatched_train_is_counted(tmp_path: Path, monkeypatch) -> None:
     import iu.experiments.train as train_module
 

@@ -3,7 +3,9 @@
 `plan(config)` turns a `SweepConfig` into one `TrainConfig` per run; `run_sweep(config)` runs
 them. A sweep folder holds one run folder per run and a manifest:
 
-    <out>/sweep.json                 the SweepConfig and the run folders (relative names)
+    <out>/sweep.json                 the SweepConfig and the run folders (relative names) of the
+                                     latest call, and the same of every earlier call
+                                     (`earlier_calls`, oldest first)
     <out>/k<K>-<schedule>-s<seed>/   a run folder written by `iu train` (config.json,
                                      metrics.jsonl, progress.json, checkpoint.pt, tb/)
     <out>/errors/<run>.txt           the traceback of a run that failed (removed when it succeeds)
@@ -462,6 +464,21 @@ class _Display:
             self.bar.close()
 
 
+def _earlier_calls(manifest: Path) -> list[dict]:
+    """The calls an existing sweep.json records (its earlier calls, then its own), oldest first;
+    none for a missing or unreadable one (the run folders, not the manifest, are the record
+    that `iu plot` reads)."""
+    try:
+        old = json.loads(manifest.read_text())
+    except (OSError, ValueError):
+        return []
+    if not isinstance(old, dict):
+        return []
+    earlier = old.get("earlier_calls")
+    earlier = earlier if isinstance(earlier, list) else []
+    return [*earlier, {k: old.get(k) for k in ("config", "runs", "started", "finished")}]
+
+
 class _Sweep:
     """Bookkeeping shared by the three ways of running: statuses, errors, the manifest."""
 
@@ -477,6 +494,7 @@ class _Sweep:
         self.display = _Display(runs, progress)
         self.display.finished = sum(s == "done" for s in self.status.values())
         self.started = time.strftime("%Y-%m-%dT%H:%M:%S")
+        self.earlier_calls = _earlier_calls(self.dir / MANIFEST_NAME)
 
     def todo(self) -> list["TrainConfig"]:
         return [r for r in self.runs if self.status[Path(r.out).name] != "done"]
@@ -490,6 +508,7 @@ class _Sweep:
             "status": self.status,
             "started": self.started,
             "finished": time.strftime("%Y-%m-%dT%H:%M:%S") if finished else None,
+            "earlier_calls": self.earlier_calls,
         })
 
     def started_run(self, run: "TrainConfig") -> None:
