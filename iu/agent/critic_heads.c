@@ -123,6 +123,18 @@ static inline __attribute__((always_inline)) void head_pass(
     }
 #define DISPATCH(A, ...) DISPATCH_TO(head_pass, A, __VA_ARGS__)
 
+/* Head k's rows of the head-parameter gradients set to zero before the passes add to them
+ * (any of them may be NULL: not needed). */
+static void zero_head_grads(int k, int H, int A, float *du, float *dc, float *dv) {
+    for (int h = 0; h < H; h++) {
+        const size_t kh = (size_t)k * H + h;
+        if (dv) dv[kh] = 0.0f;
+        if (dc) dc[kh] = 0.0f;
+        if (du)
+            for (int j = 0; j < A; j++) du[kh * A + j] = 0.0f;
+    }
+}
+
 /* Returns 0, or -1 for an action size this kernel does not handle (A > 8). */
 int critic_heads_forward(int K, int H, int A, int B, const float *z_t, const float *a,
                          int per_head, const float *u, const float *c, const float *v,
@@ -168,13 +180,7 @@ int critic_heads_backward(int K, int H, int A, int B, const float *z_t, const fl
             for (int b = 0; b < B; b++) qk[b] = d[k];
         if (dak && per_head)
             for (size_t i = 0; i < (size_t)A * B; i++) dak[i] = 0.0f;
-        for (int h = 0; h < H; h++) {
-            const size_t kh = (size_t)k * H + h;
-            if (dv) dv[kh] = 0.0f;
-            if (dc) dc[kh] = 0.0f;
-            if (du)
-                for (int j = 0; j < A; j++) du[kh * A + j] = 0.0f;
-        }
+        zero_head_grads(k, H, A, du, dc, dv);
         for (int b0 = 0; b0 < B; b0 += CHUNK) {
             const int n = B - b0 < CHUNK ? B - b0 : CHUNK;
             for (int h = 0; h < H; h++) {
@@ -213,12 +219,7 @@ int critic_heads_td_step(int K, int H, int A, int B, const float *z_t, const flo
         float *dz_t = dz_all ? dz_all + (size_t)i * H * B : NULL;
         float *qk = q + (size_t)k * B, *gk = g + (size_t)k * B;
         const float *yk = y + (size_t)k * B;
-        for (int h = 0; h < H; h++) {
-            const size_t kh = (size_t)k * H + h;
-            dv[kh] = 0.0f;
-            dc[kh] = 0.0f;
-            for (int j = 0; j < A; j++) du[kh * A + j] = 0.0f;
-        }
+        zero_head_grads(k, H, A, du, dc, dv);
         for (int b0 = 0; b0 < B; b0 += CHUNK) {
             const int n = B - b0 < CHUNK ? B - b0 : CHUNK;
             for (int b = 0; b < n; b++) qk[b0 + b] = d[k];

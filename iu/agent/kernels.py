@@ -203,10 +203,15 @@ def critic_backward(z_t: torch.Tensor | None, a: torch.Tensor, u: torch.Tensor, 
                                       u.data_ptr(), c.data_ptr(), v.data_ptr(), _ptr(d), g.data_ptr(),
                                       _ptr(q), _ptr(dz), _ptr(du), _ptr(dc), _ptr(dv), _ptr(da), n), A)
     if dz is not None:
-        dz = dz[0] if n == 1 else dz.sum(0)
+        dz = _sum_threads(dz)
     if da is not None and not per_head:
-        da = da[0] if n == 1 else da.sum(0)
+        da = _sum_threads(da)
     return q, dz, du, dc, dv, da
+
+
+def _sum_threads(acc: torch.Tensor) -> torch.Tensor:
+    """The sum of a kernel's per-thread accumulators (threads, ...), without a pass for one."""
+    return acc[0] if acc.shape[0] == 1 else acc.sum(0)
 
 
 def critic_td_step(z_t: torch.Tensor | None, a: torch.Tensor, u: torch.Tensor, c: torch.Tensor,
@@ -227,7 +232,7 @@ def critic_td_step(z_t: torch.Tensor | None, a: torch.Tensor, u: torch.Tensor, c
                                      g.data_ptr(), _ptr(dz), du.data_ptr(), dc.data_ptr(), dv.data_ptr(),
                                      scratch.data_ptr(), n), A)
     if dz is not None:
-        dz = dz[0] if n == 1 else dz.sum(0)
+        dz = _sum_threads(dz)
     return q, g, dz, du, dc, dv
 
 

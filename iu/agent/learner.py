@@ -196,6 +196,10 @@ class AdamStepper:
             torch._fused_adam_(params, [p.grad for p in params], exp_avgs, exp_avg_sqs, [], group_steps,
                                lr=group["lr"], beta1=beta1, beta2=beta2, weight_decay=group["weight_decay"],
                                eps=group["eps"], amsgrad=False, maximize=False)
+        self._soft_update()
+
+    def _soft_update(self) -> None:
+        """t <- t + tau (p - t) for every parameter's target (the torch paths' one call)."""
         if self.targets is not None:
             with torch.no_grad():
                 torch._foreach_lerp_(self.targets, self.params, self.tau)
@@ -208,9 +212,7 @@ class AdamStepper:
             if name in self._lowp_grads:
                 p.grad = self._lowp_grads.pop(name).to(p.dtype)
         self.opt.step()
-        if self.targets is not None:
-            with torch.no_grad():
-                torch._foreach_lerp_(self.targets, self.params, self.tau)
+        self._soft_update()
         self.refresh_shadows()
 
 
