@@ -105,6 +105,11 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--device", default="cpu", help="device of the learner benchmark (cpu or cuda)")
     args = parser.parse_args()
+    from iu.agent.config import device_problem
+
+    problem = device_problem(args.device)
+    if problem:
+        parser.error(f"--device: {problem}")
     torch.set_num_threads(args.threads)
     results = run(args.quick, {s.strip() for s in args.skip.split(",") if s.strip()}, args.device)
     out = Path(args.out)

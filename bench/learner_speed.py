@@ -50,10 +50,13 @@ def flops_per_update(K: int, batch: int, obs_dim: int = 8, action_dim: int = 2,
     return batch * (target + critic_step + actor_step)
 
 
-def square_matmul(flops: float) -> Callable[[], torch.Tensor]:
-    """One float32 matmul of two n x n matrices with 2 n^3 as close to `flops` as can be."""
+def square_matmul(flops: float, device: str = "cpu") -> Callable[[], object]:
+    """One float32 matmul of two n x n matrices with 2 n^3 as close to `flops` as can be, on
+    `device` (on a GPU each call waits for the result, as the learner's `.item()` does)."""
     n = max(16, round((flops / 2) ** (1 / 3)))
-    a, b, out = torch.randn(n, n), torch.randn(n, n), torch.empty(n, n)
+    a, b, out = (torch.randn(n, n, device=device) for _ in range(3))
+    if torch.device(device).type == "cuda":
+        return lambda: (torch.mm(a, b, out=out), torch.cuda.synchronize())
     return lambda: torch.mm(a, b, out=out)
 
 
@@ -108,7 +111,7 @@ def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None
     flops = flops_per_update(K, batch, obs_dim, action_dim, cfg.actor_hidden, cfg.critic_hidden,
                              cfg.critic_form)
     if limit:
-        fns["limit_updates_per_s"] = square_matmul(flops)
+        fns["limit_updates_per_s"] = square_matmul(flops, cfg.device)
     for fn in fns.values():  # warm-up: allocations, first-call dispatch
         for _ in range(3):
             fn()

@@ -458,6 +458,17 @@ def test_bad_config_raises_value_error_naming_the_field(field, value):
         AgentConfig(**{field: value})
 
 
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_a_device_this_machine_lacks_is_a_clear_error():
+    from iu.agent.config import device_problem
+
+    assert device_problem("cpu") is None
+    assert "device 'cuda:1' is not available here" in device_problem("cuda:1")
+    cfg = AgentConfig(device="cuda")  # a config names a device; using it is checked where it is used
+    with pytest.raises(ValueError, match="Learner: device 'cuda' is not available here"):
+        Learner(cfg, OBS, ACT, 2)
+
+
 def test_config_defaults_are_lillicrap():
     c = AgentConfig()
     assert (c.actor_hidden, c.critic_hidden, c.critic_form) == (200, 400, "preactivation")

@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import pytest
+import torch
 
 from iu.cli import main
 
@@ -57,6 +58,8 @@ def test_train_help_lists_hyperparameters(capsys):
         (["train", "--steps", "10", "--full"], "either --full or --steps"),
         (["eval", "no/such/run"], "not a run folder"),
         (["tasks", "--blocks", "2", "--kind", "triples"], "kind"),
+        pytest.param(["train", "--device", "cuda"], "--device: device 'cuda' is not available here",
+                     marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
     ],
 )
 def test_bad_arguments_give_one_clear_line(args, message, tmp_path, capsys):
@@ -116,6 +119,21 @@ def test_resume_extends_a_run(trained_run, capsys):
     assert [r["step"] for r in rows] == [0, 200, 400, 600]
     assert main(["train", "--resume", str(trained_run), "--seed", "3"]) == 2
     assert "only --steps" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
+def test_a_gpu_run_is_evaluated_on_the_cpu_of_a_machine_without_one(trained_run, tmp_path, capsys):
+    import shutil
+
+    run = tmp_path / "gpu-run"
+    shutil.copytree(trained_run, run)
+    config = json.loads((run / "config.json").read_text())
+    config["agent"]["device"] = "cuda"  # as `iu train --device cuda` on a GPU machine writes it
+    (run / "config.json").write_text(json.dumps(config))
+    assert main(["eval", str(run), "--episodes", "1", "--intentional-episodes", "1", "--json"]) == 0
+    assert len(json.loads(capsys.readouterr().out)["heads"]) == 6
+    assert main(["train", "--resume", str(run), "--steps", "800", "--quiet"]) == 2  # training there: refused
+    assert "device 'cuda' is not available" in capsys.readouterr().err
 
 
 def test_video_and_strip(trained_run, tmp_path):

@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import pytest
+import torch
 
 from iu.agent import AgentConfig
 from iu.experiments.run import load_run, read_metrics
@@ -113,6 +114,8 @@ def test_a_non_empty_folder_is_not_overwritten(tmp_path):
         (dict(steps=0), "steps must be positive"),
         (dict(schedule="sometimes"), "schedule"),
         (dict(task_list="near(red, purple"), "position"),
+        pytest.param(dict(agent=AgentConfig(device="cuda")), "device 'cuda' is not available",
+                     marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
     ],
 )
 def test_bad_configs_raise_clear_errors_and_write_nothing(tmp_path, change, message):

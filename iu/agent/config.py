@@ -9,6 +9,23 @@ CRITIC_FORMS = ("preactivation", "additive")
 PRECISIONS = ("float32", "bfloat16")
 
 
+def device_problem(device: str) -> str | None:
+    """Why tensors cannot be made on `device` in this process ("cuda" on a CPU build of torch
+    or a machine without a GPU, a device index past the last one), or None if they can.
+    `AgentConfig` checks only that `device` is a device string, so that a run's config made on
+    one machine still loads on another; this is the check before training on it."""
+    import torch
+
+    try:
+        torch.empty(1, device=device)
+    except (RuntimeError, AssertionError, ValueError, TypeError) as e:  # CPU builds raise AssertionError
+        reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        extra = "" if str(device).split(":")[0] != "cuda" else f" (torch {torch.__version__}: " \
+            f"torch.cuda.is_available() is {torch.cuda.is_available()})"
+        return f"device {device!r} is not available here: {reason}{extra}"
+    return None
+
+
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
     """Everything the learner needs besides the problem's sizes. Invalid values raise ValueError."""

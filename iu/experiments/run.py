@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,6 +34,7 @@ class LoadedRun:
 def load_run(path: str | Path) -> LoadedRun:
     """Load a run folder written by `iu train`; a clear error if it is not one."""
     from iu.agent import Learner
+    from iu.agent.config import device_problem
 
     path = Path(path)
     config = load_run_config(path)
@@ -41,8 +43,11 @@ def load_run(path: str | Path) -> LoadedRun:
     ckpt = load_checkpoint(path / CHECKPOINT_NAME)
     make_env = make_env_factory(config)
     env = make_env()
+    agent = config.agent
+    if device_problem(agent.device):  # trained on a GPU, looked at on a machine without one
+        agent = dataclasses.replace(agent, device="cpu")
     learner = Learner(
-        config.agent, env.observation_space.shape[0], env.action_space.shape[0], len(task_names),
+        agent, env.observation_space.shape[0], env.action_space.shape[0], len(task_names),
         seed=config.seed,
     )
     learner.load_state_dict(ckpt["learner"])

@@ -20,6 +20,7 @@ import torch
 
 from iu.agent import AgentConfig, Learner, OrnsteinUhlenbeck, ReplayBuffer, make_schedule
 from iu.agent.behaviour import check_schedule_name
+from iu.agent.config import device_problem
 from iu.experiments import presets
 from iu.experiments.checkpoint import (
     CHECKPOINT_NAME,
@@ -94,6 +95,9 @@ class TrainConfig:
         if self.scale is not None and self.scale <= 0:
             raise ValueError(f"scale must be positive, got {self.scale}")
         check_schedule_name(self.schedule)
+        problem = device_problem(self.agent.device)
+        if problem:
+            raise ValueError(f"--device: {problem}")
 
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
