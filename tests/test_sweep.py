@@ -13,7 +13,9 @@ import os
 from pathlib import Path
 
 import pytest
+import torch
 
+from iu.agent import AgentConfig
 from iu.experiments import sweep as sweep_module
 from iu.experiments.sweep import SweepConfig, SweepFailed, plan, run_sweep
 
@@ -100,6 +102,8 @@ def test_plan(tmp_path: Path) -> None:
     ({"eval_episodes": 0}, "eval_episodes"),
     ({"workers": 0}, "workers"),
     ({"ray": ""}, "ray"),
+    pytest.param({"agent": AgentConfig(device="cuda")}, "--device: device 'cuda' is not available here",
+                 marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
 ])
 def test_bad_config(tmp_path: Path, fields: dict, message: str) -> None:
     with pytest.raises(ValueError, match=message):

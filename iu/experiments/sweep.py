@@ -158,6 +158,12 @@ class SweepConfig:
             raise ValueError(f'ray must be None, "local" or a Ray address, got {self.ray!r}')
         if self.out is not None and not str(self.out).strip():
             raise ValueError("out must be a folder name")
+        if self.agent is not None and self.ray in (None, "local"):  # the runs train on this machine
+            from iu.agent.config import device_problem
+
+            problem = device_problem(self.agent.device)
+            if problem:
+                raise ValueError(f"--device: {problem}")
 
     def to_dict(self) -> dict[str, Any]:
         data = dataclasses.asdict(dataclasses.replace(self, agent=None))
