@@ -9,7 +9,8 @@ comparable):
   and against the machine's own limit (the update's FLOPs at the sustained rate of one plain
   float32 matmul of the same total FLOPs, timed in the same alternating rounds as the learner);
   the same with `precision="bfloat16"` (the actor's layer-3 products on bf16 copies), against
-  the same float32 limit;
+  the same float32 limit; each row says whether its precision is the one that the default
+  (`precision="auto"`) resolves to on this machine for that K;
 - end-to-end training steps/s at K = 1 against Stable-Baselines3's DDPG (optional extra `bench`);
 - evaluating 43 heads x 10 episodes batched against 430 sequential episodes;
 - the environment step against the raw MuJoCo physics it contains.
@@ -74,7 +75,8 @@ def run(quick: bool, skip: set[str], device: str) -> dict:
                            f"{row['reference_updates_per_s']:6.1f}")
                 print(f"learner {precision} K={k:2d} batch={batch:3d}: {row['updates_per_s']:7.1f} "
                       f"updates/s  ({against}, float32 limit {limit:7.1f}, "
-                      f"{100 * row['fraction_of_limit']:4.1f}% of it)", flush=True)
+                      f"{100 * row['fraction_of_limit']:4.1f}% of it){'  [the default here]' if row['default'] else ''}",
+                      flush=True)
     if "sb3" not in skip:
         try:
             results["train_vs_sb3"] = train_vs_sb3.measure(1000 if quick else 3000, 1 if quick else 3)

@@ -24,7 +24,7 @@ from typing import Callable
 
 import torch
 
-from iu.agent.config import AgentConfig
+from iu.agent.config import AgentConfig, resolve_precision
 from iu.agent.learner import Learner
 from iu.agent import kernels
 from iu.agent.reference import ReferenceLearner
@@ -102,7 +102,7 @@ def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None
             with kernels.use_kernels(False):  # the critic's per-head part as plain torch ops
                 learner.update(b)
         fns["unfused_updates_per_s"] = unfused_update
-    if float32 and cfg.precision != "float32":  # the same learner in float32, for the ratio
+    if float32 and learner.precision != "float32":  # the same learner in float32, for the ratio
         learner32 = Learner(dataclasses.replace(cfg, precision="float32"), obs_dim, action_dim, K, seed=0)
         fns["float32_updates_per_s"] = lambda: learner32.update(b)
     if reference:
@@ -119,7 +119,8 @@ def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None
     for _ in range(rounds):
         for k, fn in fns.items():
             rates[k].append(_rate(fn, seconds / rounds))
-    out: dict = {"K": K, "batch": batch, "device": cfg.device, "precision": cfg.precision,
+    out: dict = {"K": K, "batch": batch, "device": cfg.device, "precision": learner.precision,
+                 "default": learner.precision == resolve_precision("auto", K, cfg.device),
                  "threads": torch.get_num_threads()}
     for k, r in rates.items():
         out[k] = statistics.median(r)
@@ -140,7 +141,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--heads", type=int, nargs="+", default=[1, 18, 43])
     p.add_argument("--batches", type=int, nargs="+", default=[64, 256])
     p.add_argument("--seconds", type=float, default=2.0, help="per learner per configuration")
-    p.add_argument("--precision", choices=["float32", "bfloat16"], default="float32")
+    p.add_argument("--precision", choices=["auto", "float32", "bfloat16"], default="float32")
     p.add_argument("--no-reference", action="store_true")
     p.add_argument("--threads", type=int, default=THREADS)
     args = p.parse_args(argv)

@@ -231,7 +231,8 @@ def test_loss_gradients_match_autograd():
 
 
 def _small_config(**kw):
-    return AgentConfig(actor_hidden=32, critic_hidden=48, **kw)
+    """Small networks, float32 unless `precision` is given (the reference learner's arithmetic)."""
+    return AgentConfig(actor_hidden=32, critic_hidden=48, **{"precision": "float32", **kw})
 
 
 @pytest.mark.parametrize("K,form", [(1, "preactivation"), (5, "preactivation"), (5, "additive"), (18, "preactivation")])
@@ -474,7 +475,24 @@ def test_config_defaults_are_lillicrap():
     assert (c.actor_hidden, c.critic_hidden, c.critic_form) == (200, 400, "preactivation")
     assert (c.actor_lr, c.critic_lr, c.critic_l2, c.gamma, c.tau) == (1e-4, 1e-3, 1e-2, 0.99, 1e-3)
     assert (c.batch_size, c.replay_size, c.ou_theta, c.ou_sigma) == (64, 1_000_000, 0.15, 0.2)
-    assert c.precision == "float32" and c.device == "cpu" and c.updates_per_step == 1
+    assert c.precision == "auto" and c.device == "cpu" and c.updates_per_step == 1
+
+
+def test_auto_precision_is_bfloat16_only_where_it_was_measured_faster(monkeypatch):
+    from iu.agent import config as config_module
+    from iu.agent.config import AUTO_BFLOAT16_MIN_HEADS, resolve_precision
+
+    assert AUTO_BFLOAT16_MIN_HEADS == 6
+    for named in ("float32", "bfloat16"):
+        assert resolve_precision(named, 43) == resolve_precision(named, 1, "cuda") == named
+    for native in (True, False):
+        monkeypatch.setattr(config_module, "native_bf16_matmul", lambda: native)
+        assert [resolve_precision("auto", k) for k in (1, 5, 6, 43)] == \
+            ["float32", "float32"] + ["bfloat16" if native else "float32"] * 2
+        assert resolve_precision("auto", 43, "cuda:0") == "float32"  # not measured on a GPU
+        learner = Learner(_small_config(precision="auto"), OBS, ACT, 6)
+        assert learner.precision == ("bfloat16" if native else "float32")
+        assert learner.state.actor.matmul_dtype == (torch.bfloat16 if native else None)
 
 
 @pytest.mark.parametrize("kernel", [False, True])

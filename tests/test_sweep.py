@@ -89,6 +89,24 @@ def test_plan(tmp_path: Path) -> None:
     assert SweepConfig().resolved().workers == os.cpu_count()
 
 
+@pytest.mark.parametrize("native", [True, False])
+def test_a_sweep_resolves_one_precision_for_all_its_runs(tmp_path: Path, monkeypatch, native: bool) -> None:
+    """precision "auto": the precision of the sweep's largest task count for every run (K = 1
+    too, so that the streams compare under one precision), unless its runs already started."""
+    from iu.agent import config as config_module
+
+    monkeypatch.setattr(config_module, "native_bf16_matmul", lambda: native)
+    chosen = "bfloat16" if native else "float32"
+    assert [r.agent.precision for r in plan(small(tmp_path, seeds=1))] == [chosen] * 3
+    assert [r.agent.precision for r in plan(small(tmp_path / "ddpg", seeds=1, tasks=[1]))] == ["float32"]
+    named = plan(small(tmp_path, seeds=1, agent=AgentConfig(precision="float32")))
+    assert {r.agent.precision for r in named} == {"float32"}
+    other = "float32" if native else "bfloat16"
+    (tmp_path / "k6-fixed-s0").mkdir()
+    (tmp_path / "k6-fixed-s0" / "config.json").write_text(json.dumps({"agent": {"precision": other}}))
+    assert {r.agent.precision for r in plan(small(tmp_path, seeds=2))} == {other}  # rerun: continues
+
+
 @pytest.mark.parametrize("fields, message", [
     ({"experiment": "fig9"}, "unknown experiment"),
     ({"seeds": 0}, "seeds"),

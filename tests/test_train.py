@@ -124,6 +124,19 @@ def test_bad_configs_raise_clear_errors_and_write_nothing(tmp_path, change, mess
     assert not (tmp_path / "run").exists()
 
 
+def test_a_run_records_the_precision_that_auto_resolved_to(tmp_path, monkeypatch):
+    from iu.agent import config as config_module
+    from iu.agent.config import resolve_precision
+
+    run = train(tiny(tmp_path / "run", steps=400), progress=False)  # this machine's own choice
+    stored = json.loads((run / "config.json").read_text())["agent"]["precision"]
+    assert stored == resolve_precision("auto", 6) and load_run(run).learner.precision == stored
+    for native in (True, False):
+        monkeypatch.setattr(config_module, "native_bf16_matmul", lambda: native)
+        assert tiny(tmp_path / "a").resolved().agent.precision == ("bfloat16" if native else "float32")
+        assert tiny(tmp_path / "a", tasks=1).resolved().agent.precision == "float32"
+
+
 def test_a_custom_task_list_replaces_the_preset_stream(tmp_path):
     run = train(
         tiny(tmp_path / "run", tasks=None, task_list="near(fist, red); far(fist, blue)", steps=400),

@@ -6,7 +6,35 @@ import dataclasses
 import math
 
 CRITIC_FORMS = ("preactivation", "additive")
-PRECISIONS = ("float32", "bfloat16")
+PRECISIONS = ("auto", "float32", "bfloat16")
+AUTO_BFLOAT16_MIN_HEADS = 6
+""""auto" runs bfloat16 from this many heads on a CPU with bf16 matmul instructions: measured
+faster there at K = 6, 7, 12, 18, 36, 43 (1.08-1.48x, 1 and 2 threads), slower at K = 1-3
+(0.88-1.00x), even at K = 4-5 (docs/performance.md)."""
+
+
+def native_bf16_matmul() -> bool:
+    """Whether this CPU has bf16 matrix instructions (AMX or AVX512-BF16) for torch's CPU matmuls."""
+    import torch
+
+    cpu = getattr(torch, "cpu", None)
+    checks = [getattr(cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    try:
+        return any(check() for check in checks if check is not None)
+    except RuntimeError:
+        return False
+
+
+def resolve_precision(precision: str, num_heads: int, device: str = "cpu") -> str:
+    """The precision that `precision` names for a learner of `num_heads` heads on `device`:
+    "auto" is "bfloat16" on a CPU with bf16 matmul instructions from AUTO_BFLOAT16_MIN_HEADS
+    heads (where it is the faster path and passes the learning test), else "float32"; the other
+    names stand for themselves."""
+    if precision != "auto":
+        return precision
+    on_cpu = str(device).split(":")[0] == "cpu"
+    fast = on_cpu and num_heads >= AUTO_BFLOAT16_MIN_HEADS and native_bf16_matmul()
+    return "bfloat16" if fast else "float32"
 
 
 def device_problem(device: str) -> str | None:
@@ -83,14 +111,13 @@ class AgentConfig:
     device: str = "cpu"
     """Torch device of the networks and of sampled batches."""
 
-    precision: str = "float32"
-    """"float32" (default) or "bfloat16": the actor's per-head layer-3 products (the update's
-    largest matmuls: forward, input and weight gradients, online and target actor) run on bf16
-    copies of their inputs (AMX where the CPU has it); on the CPU the bf16 copies of W3 are
-    kept by the Adam step and the soft update (one pass), and W3's gradient stays bf16.
-    Parameters, optimiser state, the other gradients and activations, the critic (Q itself)
-    and the losses stay float32. Faster from about K = 18 heads, slower at K = 1
-    (docs/performance.md)."""
+    precision: str = "auto"
+    """"auto" (default), "float32" or "bfloat16". "auto" is the faster of the two for this
+    learner (`resolve_precision`): bfloat16 from 6 heads on a CPU with AMX or AVX512-BF16,
+    else float32; a run's config.json records what it resolved to, and a sweep resolves one
+    precision for all its runs. bfloat16 runs the actor's per-head layer-3 products (forward,
+    input and weight gradients, online and target actor) on bf16 copies of their inputs;
+    parameters, optimiser state, the critic and the losses stay float32 (docs/performance.md)."""
 
     def __post_init__(self) -> None:
         def positive_int(name: str) -> None:

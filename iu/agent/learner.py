@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from iu.agent import kernels
-from iu.agent.config import AgentConfig, device_problem
+from iu.agent.config import AgentConfig, device_problem, resolve_precision
 from iu.agent.losses import actor_loss, actor_loss_grad, td_loss, td_target
 from iu.agent.networks import Actor, Critic
 from iu.agent.replay import Batch
@@ -242,7 +242,8 @@ class Learner:
         actor = Actor(obs_dim, action_dim, num_heads, config.actor_hidden, generator=gen).to(self.device)
         critic = Critic(obs_dim, action_dim, num_heads, config.critic_hidden, config.critic_form,
                         generator=gen).to(self.device)
-        actor.matmul_dtype = torch.bfloat16 if config.precision == "bfloat16" else None
+        self.precision = resolve_precision(config.precision, self.num_heads, config.device)
+        actor.matmul_dtype = torch.bfloat16 if self.precision == "bfloat16" else None
         target_actor, target_critic = copy.deepcopy(actor), copy.deepcopy(critic)
         for p in (*target_actor.parameters(), *target_critic.parameters()):
             p.requires_grad_(False)

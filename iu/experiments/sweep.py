@@ -212,6 +212,8 @@ def plan(config: SweepConfig) -> list["TrainConfig"]:
     config.validate()
     config = config.resolved()
     agent = config.agent if config.agent is not None else AgentConfig()
+    if agent.precision == "auto":  # one precision for all runs: the streams compare under it
+        agent = dataclasses.replace(agent, precision=_sweep_precision(config, agent.device))
     threads = 1 if config.ray not in (None, "local") else threads_per_worker(config.workers)
     runs = []
     for seed in range(config.seeds):
@@ -232,6 +234,23 @@ def plan(config: SweepConfig) -> list["TrainConfig"]:
                     agent=agent,
                 ).resolved())
     return runs
+
+
+def _sweep_precision(config: SweepConfig, device: str) -> str:
+    """What precision "auto" stands for in this sweep: the one its runs were started with, if
+    any was (so that rerunning the command continues them), else `resolve_precision` for its
+    largest task count, on the machine that plans the sweep."""
+    from iu.agent.config import resolve_precision
+    from iu.experiments.train import CONFIG_NAME
+
+    for seed in range(config.seeds):
+        for schedule in config.schedules:
+            for count in config.tasks:
+                stored = _read_json(Path(config.out) / run_name(count, schedule, seed) / CONFIG_NAME)
+                precision = stored.get("agent", {}).get("precision") if isinstance(stored, dict) else None
+                if precision in ("float32", "bfloat16"):
+                    return precision
+    return resolve_precision("auto", max(config.tasks), device)
 
 
 # --- the state of a run folder -----------------------------------------------------------------

@@ -20,7 +20,7 @@ import torch
 
 from iu.agent import AgentConfig, Learner, OrnsteinUhlenbeck, ReplayBuffer, make_schedule
 from iu.agent.behaviour import check_schedule_name
-from iu.agent.config import device_problem
+from iu.agent.config import device_problem, resolve_precision
 from iu.experiments import presets
 from iu.experiments.checkpoint import (
     CHECKPOINT_NAME,
@@ -110,7 +110,9 @@ class TrainConfig:
             intentional = self.intentional or experiment.intentional
         out = self.out or f"runs/{self.experiment}-k{tasks}-s{self.seed}"
         scale = self.scale if self.scale is not None else experiment.scale
-        return dataclasses.replace(self, tasks=tasks, out=out, scale=scale, intentional=intentional)
+        agent = dataclasses.replace(self.agent, precision=resolve_precision(self.agent.precision, tasks,
+                                                                            self.agent.device))
+        return dataclasses.replace(self, tasks=tasks, out=out, scale=scale, intentional=intentional, agent=agent)
 
     def stream(self) -> list[str]:
         """The task strings of this run's stream, in order."""
