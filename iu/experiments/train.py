@@ -251,7 +251,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(str(run_dir / "tb"), purge_step=step if step else None)
-    bar = _progress(progress, config.steps, step)
+    bar = _progress(progress, config.steps, step, f"{num_heads} tasks, {learner.precision}")
     last_test = metrics_rows[-1]["test_reward"][intentional] if metrics_rows else float("nan")
     episode_t = 0
     train_reward_sum, train_steps = 0.0, 0
@@ -341,12 +341,12 @@ def _eval_seed(seed: int, evaluation: int) -> int:
     return int(np.random.SeedSequence([seed, 1_000_003, evaluation]).generate_state(1)[0])
 
 
-def _progress(enabled: bool, total: int, initial: int):
+def _progress(enabled: bool, total: int, initial: int, desc: str):
     if not enabled:
         return None
     from tqdm import tqdm
 
-    return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, smoothing=0.05)
+    return tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True, smoothing=0.05, desc=desc)
 
 
 def _log_tensorboard(writer, row: dict, task_names: list[str], intentional: int) -> None:
