@@ -8,9 +8,10 @@ import math
 CRITIC_FORMS = ("preactivation", "additive")
 PRECISIONS = ("auto", "float32", "bfloat16")
 AUTO_BFLOAT16_MIN_HEADS = 6
-""""auto" runs bfloat16 from this many heads on a CPU with bf16 matmul instructions: measured
-faster there at K = 6, 7, 12, 18, 36, 43 (1.08-1.48x, 1 and 2 threads), slower at K = 1-3
-(0.88-1.00x), even at K = 4-5 (docs/performance.md)."""
+""""auto" runs bfloat16 from this many heads on a CPU with bf16 matmul instructions. Measured on
+an AMX CPU (docs/performance.md): faster at K = 6, 7, 12, 18, 36, 43 (1.08-1.48x, 1 and 2
+threads), slower at K = 1-3 (0.88-1.00x), mixed at K = 4-5 (0.98-1.11x); a CPU with
+AVX512-BF16 but no AMX was not measured."""
 
 
 def native_bf16_matmul() -> bool:
