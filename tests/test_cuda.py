@@ -33,7 +33,7 @@ def _batch(B: int, K: int, seed: int, device: str = "cpu") -> Batch:
 
 @pytest.mark.parametrize("form", ["preactivation", "additive"])
 def test_cuda_updates_equal_cpu_updates(form):
-    cfg = AgentConfig(actor_hidden=32, critic_hidden=48, critic_form=form, tau=0.05)
+    cfg = AgentConfig(actor_hidden=32, critic_hidden=48, critic_form=form, tau=0.05, precision="float32")
     cpu = Learner(cfg, OBS, ACT, 5, seed=3)
     gpu = Learner(dataclasses.replace(cfg, device="cuda"), OBS, ACT, 5, seed=3)
     for step in range(4):
