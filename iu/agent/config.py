@@ -55,6 +55,13 @@ def device_problem(device: str) -> str | None:
     return None
 
 
+def check_device(device: str, label: str = "--device") -> None:
+    """ValueError `label: <device_problem>` if `device` cannot be used here."""
+    problem = device_problem(device)
+    if problem:
+        raise ValueError(f"{label}: {problem}")
+
+
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
     """Everything the learner needs besides the problem's sizes. Invalid values raise ValueError."""

@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from iu.agent import kernels
-from iu.agent.config import AgentConfig, device_problem, resolve_precision
+from iu.agent.config import AgentConfig, check_device, resolve_precision
 from iu.agent.losses import actor_loss, actor_loss_grad, td_loss, td_target
 from iu.agent.networks import Actor, Critic
 from iu.agent.replay import Batch
@@ -232,9 +232,7 @@ class Learner:
         for name, v in (("obs_dim", obs_dim), ("action_dim", action_dim), ("num_heads", num_heads)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"Learner {name} must be a positive integer, got {v!r}")
-        problem = device_problem(config.device)
-        if problem:
-            raise ValueError(f"Learner: {problem}")
+        check_device(config.device, "Learner")
         self.config = config
         self.obs_dim, self.action_dim, self.num_heads = int(obs_dim), int(action_dim), int(num_heads)
         self.device = torch.device(config.device)

@@ -159,11 +159,9 @@ class SweepConfig:
         if self.out is not None and not str(self.out).strip():
             raise ValueError("out must be a folder name")
         if self.agent is not None and self.ray in (None, "local"):  # the runs train on this machine
-            from iu.agent.config import device_problem
+            from iu.agent.config import check_device
 
-            problem = device_problem(self.agent.device)
-            if problem:
-                raise ValueError(f"--device: {problem}")
+            check_device(self.agent.device)
 
     def to_dict(self) -> dict[str, Any]:
         data = dataclasses.asdict(dataclasses.replace(self, agent=None))
@@ -237,19 +235,17 @@ def plan(config: SweepConfig) -> list["TrainConfig"]:
 
 
 def _sweep_precision(config: SweepConfig, device: str) -> str:
-    """What precision "auto" stands for in this sweep: the one its runs were started with, if
-    any was (so that rerunning the command continues them), else `resolve_precision` for its
-    largest task count, on the machine that plans the sweep."""
+    """What precision "auto" stands for in this sweep: the one the runs already in its folder
+    were started with, if any (so that rerunning the command continues them), else
+    `resolve_precision` for its largest task count, on the machine that plans the sweep."""
     from iu.agent.config import resolve_precision
     from iu.experiments.train import CONFIG_NAME
 
-    for seed in range(config.seeds):
-        for schedule in config.schedules:
-            for count in config.tasks:
-                stored = _read_json(Path(config.out) / run_name(count, schedule, seed) / CONFIG_NAME)
-                precision = stored.get("agent", {}).get("precision") if isinstance(stored, dict) else None
-                if precision in ("float32", "bfloat16"):
-                    return precision
+    for path in sorted(Path(config.out).glob(f"*/{CONFIG_NAME}")):
+        stored = _read_json(path)
+        precision = stored.get("agent", {}).get("precision") if isinstance(stored, dict) else None
+        if precision in ("float32", "bfloat16"):
+            return precision
     return resolve_precision("auto", max(config.tasks), device)
 
 

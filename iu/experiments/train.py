@@ -20,7 +20,7 @@ import torch
 
 from iu.agent import AgentConfig, Learner, OrnsteinUhlenbeck, ReplayBuffer, make_schedule
 from iu.agent.behaviour import check_schedule_name
-from iu.agent.config import device_problem, resolve_precision
+from iu.agent.config import check_device, resolve_precision
 from iu.experiments import presets
 from iu.experiments.checkpoint import (
     CHECKPOINT_NAME,
@@ -95,9 +95,7 @@ class TrainConfig:
         if self.scale is not None and self.scale <= 0:
             raise ValueError(f"scale must be positive, got {self.scale}")
         check_schedule_name(self.schedule)
-        problem = device_problem(self.agent.device)
-        if problem:
-            raise ValueError(f"--device: {problem}")
+        check_device(self.agent.device)
 
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
