@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
 
 from iu.experiments import presets
-from iu.experiments.files import LOCK_NAME, exclusive_lock
+from iu.experiments.files import CONFIG_NAME, LOCK_NAME, exclusive_lock
 
 if TYPE_CHECKING:  # imported lazily: `iu --help` should not pay for torch
     from iu.agent import AgentConfig
@@ -239,7 +239,6 @@ def _sweep_precision(config: SweepConfig, device: str) -> str:
     were started with, if any (so that rerunning the command continues them), else
     `resolve_precision` for its largest task count, on the machine that plans the sweep."""
     from iu.agent.config import resolve_precision
-    from iu.experiments.train import CONFIG_NAME
 
     for path in sorted(Path(config.out).glob(f"*/{CONFIG_NAME}")):
         stored = _read_json(path)
@@ -297,8 +296,6 @@ def run_status(config: "TrainConfig") -> str:
 
 def _check_same_run(config: "TrainConfig") -> None:
     """ValueError if the folder holds a run trained with another configuration."""
-    from iu.experiments.train import CONFIG_NAME
-
     stored = _read_json(Path(config.out) / CONFIG_NAME)
     if not isinstance(stored, dict):
         return
@@ -371,7 +368,7 @@ def _local_worker(index: int, config: "TrainConfig", threads: int, train_fn, que
 
 
 def _small_files(run_dir: Path) -> dict[str, str]:
-    from iu.experiments.train import CONFIG_NAME, METRICS_NAME, PROGRESS_NAME
+    from iu.experiments.train import METRICS_NAME, PROGRESS_NAME
 
     files = {}
     for name in (CONFIG_NAME, METRICS_NAME, PROGRESS_NAME):
