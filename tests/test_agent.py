@@ -329,6 +329,41 @@ def test_act_and_q_values():
         learner.act(obs, np.array([0, 1]))
 
 
+def test_act_on_one_observation_matches_the_actor_as_it_learns():
+    """The training loop's call (one observation, one head; NumPy on views of the parameters)
+    gives the actor's own actions, and stays current through updates, a load and a copy."""
+    learner = Learner(_small_config(), OBS, ACT, 3, seed=0)
+    rng = np.random.default_rng(1)
+    obs = rng.standard_normal((1, OBS)).astype(np.float32)
+
+    def check(lr):
+        with torch.no_grad():
+            want = lr.state.actor(torch.from_numpy(obs)).numpy()[0]
+        for head in range(3):
+            got = lr.act(obs, head)
+            assert got.shape == (1, ACT) and got.dtype == np.float32
+            np.testing.assert_allclose(got[0], want[head], atol=1e-6)
+            np.testing.assert_allclose(got, lr.act(np.repeat(obs, 2, 0), head)[:1], atol=1e-6)
+
+    check(learner)
+    batch = _batch(32, 3)
+    for _ in range(3):
+        learner.update(batch)
+    check(learner)
+    other = Learner(_small_config(), OBS, ACT, 3, seed=5)
+    other.act(obs, 0)  # its views exist before the load
+    other.load_state_dict(learner.state_dict())
+    check(other)
+    twin = copy.deepcopy(learner)
+    twin.update(batch)
+    check(twin)
+    check(learner)
+    with pytest.raises(ValueError):
+        learner.act(obs, 3)
+    with pytest.raises(ValueError):
+        learner.act(obs[:, :2], 0)
+
+
 def test_seeded_init_is_deterministic():
     a, b, c = (Learner(_small_config(), OBS, ACT, 3, seed=s) for s in (0, 0, 1))
     assert _max_diff(a.state.actor.parameters(), b.state.actor.parameters()) == 0.0

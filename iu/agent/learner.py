@@ -271,8 +271,14 @@ class Learner:
                                        shadows=shadows, target_shadows=target_shadows)
         self._critic_step = AdamStepper(self.state.critic_opt, critic, target=target_critic, tau=config.tau)
         self._actor_loss_grad_cache: torch.Tensor | None = None
+        self._actor_arrays: tuple[np.ndarray, ...] | None = None  # NumPy views, for `_act_one`
         if self.device.type == "cpu":
             tune_malloc()
+
+    def __getstate__(self) -> dict:
+        # A copy (deepcopy, pickle) makes its own NumPy views: these are views of this one's
+        # parameters.
+        return {**self.__dict__, "_actor_arrays": None}
 
     # ------------------------------------------------------------------ updates
 
@@ -331,9 +337,14 @@ class Learner:
             raise ValueError(f"obs must have shape (N, {self.obs_dim}), got {obs.shape}")
         return torch.from_numpy(obs).to(self.device)
 
-    @torch.inference_mode()
     def act(self, obs: np.ndarray, heads: np.ndarray | int) -> np.ndarray:
         """Greedy actions, (N, action_dim): row n from head `heads[n]` (or `heads` for all)."""
+        if np.ndim(heads) == 0 and self.device.type == "cpu" and np.shape(obs)[:1] == (1,):
+            return self._act_one(obs, int(heads))
+        return self._act_batch(obs, heads)
+
+    @torch.inference_mode()
+    def _act_batch(self, obs: np.ndarray, heads: np.ndarray | int) -> np.ndarray:
         x = self._obs(obs)
         actor = self.state.actor
         if np.ndim(heads) == 0:
@@ -355,6 +366,28 @@ class Learner:
             # Gathering the rows' head weights reads less memory than computing all K heads.
             a = actor.forward_heads(x, torch.as_tensor(idx, dtype=torch.long, device=self.device))
         return a.float().cpu().numpy()
+
+    def _act_one(self, obs: np.ndarray, h: int) -> np.ndarray:
+        """`act` for one observation on the CPU (the training loop's call, once a step): the
+        same layers as matrix-vector products in NumPy, on NumPy views of the actor's parameters
+        made once (like the optimiser's kernel, this relies on the parameters being updated in
+        place). Inside the training loop, right after an update, this took about 40 us where the
+        torch path took about 130 (16 small torch operations, each slow on caches that the
+        update has just flushed)."""
+        x = np.asarray(obs, dtype=np.float32)
+        if x.shape != (1, self.obs_dim):
+            raise ValueError(f"obs must have shape (N, {self.obs_dim}), got {x.shape}")
+        if not 0 <= h < self.num_heads:
+            raise ValueError(f"head {h} out of range [0, {self.num_heads})")
+        if self._actor_arrays is None:
+            actor = self.state.actor
+            self._actor_arrays = tuple(getattr(actor, name).detach().numpy()
+                                       for name in ("w1", "b1", "w2", "b2", "w3", "b3", "w4", "b4"))
+        w1, b1, w2, b2, w3, b3, w4, b4 = self._actor_arrays
+        h1 = np.tanh(w1 @ x[0] + b1)
+        h2 = np.tanh(w2 @ h1 + b2)
+        h3 = np.tanh(w3[h] @ h2 + b3[h])
+        return np.tanh(w4[h] @ h3 + b4[h])[None]
 
     @torch.inference_mode()
     def q_values(self, obs: np.ndarray) -> np.ndarray:

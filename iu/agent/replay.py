@@ -42,9 +42,10 @@ class ReplayBuffer:
         self.device = torch.device(device)
         o, a, k = self.obs_dim, self.action_dim, self.num_rewards
         # Column layout: obs | action | rewards | next_obs | terminal.
-        self._cols = np.cumsum([0, o, a, k, o, 1])
-        self._data = np.zeros((self.capacity, int(self._cols[-1])), dtype=np.float32)  # lazily paged
-        self._scratch = np.zeros(int(self._cols[-1]), dtype=np.float32)
+        self._widths = [o, a, k, o, 1]
+        self._cols = [int(c) for c in np.cumsum([0, *self._widths])]
+        self._data = np.zeros((self.capacity, self._cols[-1]), dtype=np.float32)  # lazily paged
+        self._scratch = np.zeros(self._cols[-1], dtype=np.float32)
         self._pos = 0
         self._size = 0
         self._rng = np.random.default_rng(seed)
@@ -93,8 +94,8 @@ class ReplayBuffer:
         t = torch.from_numpy(self._data[idx])  # one gather, one tensor
         if self.device.type != "cpu":
             t = t.to(self.device, non_blocking=True)
-        c = self._cols
-        return Batch(t[:, c[0]:c[1]], t[:, c[1]:c[2]], t[:, c[2]:c[3]], t[:, c[3]:c[4]], t[:, c[4]])
+        obs, action, rewards, next_obs, terminal = torch.split(t, self._widths, dim=1)
+        return Batch(obs, action, rewards, next_obs, terminal[:, 0])
 
     def state_dict(self) -> dict[str, Any]:
         """The filled rows (in storage order, one float32 tensor), the ring position and the
