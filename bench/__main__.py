@@ -88,7 +88,7 @@ def run(quick: bool, skip: set[str], device: str) -> dict:
     if "eval" not in skip:
         results["eval"] = eval_speed.measure(2 if quick else 10)
         r = results["eval"]
-        print(f"eval {r['heads']} heads x {r['episodes']}: batched {r['batched_s']:.1f} s, "
+        print(f"eval {r['heads']} heads x {r['episodes']}: batched ({r['threads']} threads) {r['batched_s']:.1f} s, "
               f"sequential {r['sequential_s']:.1f} s, ratio {r['ratio']:.1f}", flush=True)
     if "env" not in skip:
         results["env"] = env_speed.measure(seconds=seconds)

@@ -60,9 +60,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     from iu.experiments.evaluate import Evaluator
     from iu.experiments.run import load_run
 
+    import torch
+
     run = load_run(args.run)
     evaluator = Evaluator(run.make_env, len(run.task_names), run.intentional_index,
-                          args.episodes, args.intentional_episodes)
+                          args.episodes, args.intentional_episodes, threads=torch.get_num_threads())
     result = evaluator.run(run.learner.act, seed=args.seed)
     if args.json:
         rows = [

@@ -2,11 +2,14 @@
 
 Each head acts on its own task in its own episodes. All heads' episodes form one batch of
 environments stepped together, with one batched actor forward per control step, so evaluating
-43 heads costs about one rollout's worth of network calls, not 43 x M.
+43 heads costs about one rollout's worth of network calls, not 43 x M. What remains is the
+physics (about 70% of an evaluation on one core); with `threads` > 1 the environments are
+stepped in that many threads, since MuJoCo's `mj_step` releases Python's lock.
 """
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
@@ -34,7 +37,8 @@ class Evaluator:
     """Holds a pool of environments and runs every head's test episodes in one batch.
 
     `make_env()` builds one unwrapped `PlayroomEnv` with the run's task list. The pool is built
-    once and reused across evaluations.
+    once and reused across evaluations. `threads`: how many threads step the environments
+    (each steps its own share; the result does not depend on the count).
     """
 
     def __init__(
@@ -45,9 +49,12 @@ class Evaluator:
         episodes: int = 10,
         intentional_episodes: int = 50,
         heads: Sequence[int] | None = None,
+        threads: int = 1,
     ):
         if episodes < 1 or intentional_episodes < 1:
             raise ValueError("test episodes per head must be at least 1")
+        if isinstance(threads, bool) or not isinstance(threads, int) or threads < 1:
+            raise ValueError(f"Evaluator threads must be a positive integer, got {threads!r}")
         heads = list(range(num_heads)) if heads is None else list(heads)
         counts = {h: (intentional_episodes if h == intentional else episodes) for h in heads}
         # Slots sorted by head, so that a grouped actor sees contiguous rows per head.
@@ -57,6 +64,9 @@ class Evaluator:
         self.envs = [make_env() for _ in range(len(self.slot_heads))]
         self.episode_steps = self.envs[0].config.episode_steps
         self.task_names = list(self.envs[0].task_names)
+        self.threads = min(threads, len(self.envs))
+        self._shares = [range(len(self.envs))[t::self.threads] for t in range(self.threads)]
+        self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
     def run(self, act: Callable[[np.ndarray, np.ndarray], np.ndarray], seed: int) -> EvalResult:
         """Run one greedy episode in every slot; `act(obs[N], heads[N]) -> actions[N]`."""
@@ -64,11 +74,20 @@ class Evaluator:
         obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(self.envs, seeds)])
         total = np.zeros(len(self.envs))
         last = np.zeros(len(self.envs))
+        envs, slot_heads = self.envs, self.slot_heads
+
+        def step_share(share: range) -> None:  # each thread writes its own rows only
+            for i in share:
+                obs[i], _, _, _, info = envs[i].step(actions[i])
+                last[i] = info["rewards"][slot_heads[i]]
+
         for _ in range(self.episode_steps):
-            actions = act(obs, self.slot_heads)
-            for i, env in enumerate(self.envs):
-                obs[i], _, _, _, info = env.step(actions[i])
-                last[i] = info["rewards"][self.slot_heads[i]]
+            actions = act(obs, slot_heads)
+            if self._pool is None:
+                step_share(self._shares[0])
+            else:
+                for future in [self._pool.submit(step_share, share) for share in self._shares]:
+                    future.result()  # re-raises an environment's error here
             total += last
         per_step = total / self.episode_steps
         reward = np.full(self.num_heads, np.nan)

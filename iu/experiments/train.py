@@ -220,9 +220,9 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
     noise = OrnsteinUhlenbeck(action_dim, agent_cfg.ou_theta, agent_cfg.ou_sigma,
                               rng=np.random.default_rng([config.seed, 7]))
     schedule = make_schedule(config.schedule, num_heads, intentional, np.random.default_rng([config.seed, 8]))
-    evaluator = Evaluator(
-        make_env, num_heads, intentional, config.eval_episodes, config.eval_episodes_intentional
-    )
+    # The test episodes' physics in as many threads as the learner has (a sweep's worker: 1).
+    evaluator = Evaluator(make_env, num_heads, intentional, config.eval_episodes,
+                          config.eval_episodes_intentional, threads=torch.get_num_threads())
 
     # --- state that a checkpoint carries -----------------------------------------------------
     step, evaluations, wall_offset = 0, 0, 0.0
