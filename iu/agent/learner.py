@@ -331,11 +331,18 @@ class Learner:
 
     # ------------------------------------------------------------------ acting
 
-    def _obs(self, obs: np.ndarray) -> torch.Tensor:
+    def _obs_array(self, obs: np.ndarray) -> np.ndarray:
         obs = np.asarray(obs, dtype=np.float32)
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise ValueError(f"obs must have shape (N, {self.obs_dim}), got {obs.shape}")
-        return torch.from_numpy(obs).to(self.device)
+        return obs
+
+    def _obs(self, obs: np.ndarray) -> torch.Tensor:
+        return torch.from_numpy(self._obs_array(obs)).to(self.device)
+
+    def _check_head(self, h: int) -> None:
+        if not 0 <= h < self.num_heads:
+            raise ValueError(f"head {h} out of range [0, {self.num_heads})")
 
     def act(self, obs: np.ndarray, heads: np.ndarray | int) -> np.ndarray:
         """Greedy actions, (N, action_dim): row n from head `heads[n]` (or `heads` for all)."""
@@ -349,8 +356,7 @@ class Learner:
         actor = self.state.actor
         if np.ndim(heads) == 0:
             h = int(heads)
-            if not 0 <= h < self.num_heads:
-                raise ValueError(f"head {h} out of range [0, {self.num_heads})")
+            self._check_head(h)
             # One head for all rows: that head's slices of the stacked weights, no gather.
             h2 = actor.torso(x)
             h3 = torch.tanh(torch.nn.functional.linear(h2, actor.w3[h], actor.b3[h]))
@@ -374,11 +380,8 @@ class Learner:
         place). Inside the training loop, right after an update, this took about 40 us where the
         torch path took about 130 (16 small torch operations, each slow on caches that the
         update has just flushed)."""
-        x = np.asarray(obs, dtype=np.float32)
-        if x.shape != (1, self.obs_dim):
-            raise ValueError(f"obs must have shape (N, {self.obs_dim}), got {x.shape}")
-        if not 0 <= h < self.num_heads:
-            raise ValueError(f"head {h} out of range [0, {self.num_heads})")
+        x = self._obs_array(obs)  # one row: `act` sends only those here
+        self._check_head(h)
         if self._actor_arrays is None:
             actor = self.state.actor
             self._actor_arrays = tuple(getattr(actor, name).detach().numpy()
