@@ -62,6 +62,12 @@ def _cmd_eval(args: argparse.Namespace) -> int:
 
     import torch
 
+    if args.scripted:
+        return _cmd_eval_scripted(args)
+    if args.run is None:
+        raise ValueError("give a run folder (iu eval DIR), or --scripted --experiment NAME")
+    if args.experiment or args.task:
+        raise ValueError("--experiment and --task go with --scripted; a run folder's heads are its own")
     run = load_run(args.run)
     evaluator = Evaluator(run.make_env, len(run.task_names), run.intentional_index,
                           args.episodes, args.intentional_episodes, threads=torch.get_num_threads())
@@ -81,6 +87,31 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     for i, (name, r, s) in enumerate(zip(run.task_names, result.reward, result.success)):
         mark = "*" if i == run.intentional_index else ""
         print(f"{name + mark:<{width}} {r:>11.3f} {s:>8.2f}")
+    return 0
+
+
+def _cmd_eval_scripted(args: argparse.Namespace) -> int:
+    """`iu eval --scripted`: the scripted pusher's level on the test episodes an agent gets."""
+    from iu.experiments.scripted import scripted_level
+
+    import torch
+
+    experiment, task, scale = args.experiment, args.task, None
+    if args.run is not None:  # the run's scene and intentional task, unless given
+        from iu.experiments.train import load_run_config
+
+        config = load_run_config(args.run).resolved()
+        experiment, task, scale = experiment or config.experiment, task or config.intentional, config.scale
+    if experiment is None:
+        raise ValueError("--scripted needs --experiment NAME (or a run folder)")
+    level = scripted_level(experiment, task, args.intentional_episodes, args.seed, scale,
+                           threads=torch.get_num_threads())
+    if args.json:
+        print(json.dumps({"scripted": True, **dataclasses.asdict(level)}, indent=2))
+        return 0
+    print(f"# scripted pusher, {level.experiment}, {level.episodes} test episodes (seed {level.seed})")
+    print(f"{'task':<{len(level.task) + 2}} {'test_reward':>11} {'success':>8}")
+    print(f"{level.task:<{len(level.task) + 2}} {level.reward:>11.3f} {level.success:>8.2f}")
     return 0
 
 
@@ -126,8 +157,15 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str], list[str]]:
     train_fields = add_dataclass_flags(p.add_argument_group("run"), TrainConfig)
     agent_fields = add_dataclass_flags(p.add_argument_group("agent hyperparameters"), AgentConfig)
 
-    p = sub.add_parser("eval", help="test every head of a run greedily and print a table")
-    p.add_argument("run", metavar="DIR", help="run folder written by iu train")
+    p = sub.add_parser("eval", help="test every head of a run greedily and print a table",
+                       description="Test every head of a run greedily and print a table; with "
+                       "--scripted, the scripted pusher's level on the same test episodes instead.")
+    p.add_argument("run", metavar="DIR", nargs="?", help="run folder written by iu train")
+    p.add_argument("--scripted", action="store_true",
+                   help="the scripted pusher (reads the true positions): what is attainable on the "
+                   "task; its test episodes are those of the intentional head")
+    p.add_argument("--experiment", help="with --scripted: the preset whose scene to use")
+    p.add_argument("--task", help="with --scripted: the task (default the preset's intentional task)")
     p.add_argument("--episodes", type=int, default=10, help="test episodes per head (default 10)")
     p.add_argument("--intentional-episodes", type=int, default=50,
                    help="test episodes of the intentional head (default 50)")

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from iu.agent import AgentConfig, Batch, Learner, actor_loss, critic_loss
+from iu.agent import AgentConfig, Batch, Learner, actor_loss, critic_loss, make_learner
 from iu.agent import kernels
 from iu.agent.learner import AdamStepper
 from iu.agent.networks import Actor, Critic
@@ -259,6 +259,12 @@ def test_update_matches_reference_update(K, form, kernel):
     assert s.num_updates == 4
 
 
+F32_SUM_TOL = 64 * torch.finfo(torch.float32).eps
+"""Relative to a gradient's largest entry: how far two float32 sums of the same few terms, in
+different orders (hand-written passes against autograd, AVX2 against AVX-512 kernels), may
+differ."""
+
+
 def test_actor_loss_does_not_touch_critic():
     """After an update the critic's gradients are exactly the critic loss's (eq. 2-3): the actor
     loss (eq. 4), backpropagated after them, added nothing."""
@@ -272,7 +278,9 @@ def test_actor_loss_does_not_touch_critic():
     expected = torch.autograd.grad(loss, list(critic.parameters()))
     learner.update(batch)
     for p, g in zip(s.critic.parameters(), expected):
-        torch.testing.assert_close(p.grad, g, rtol=1e-6, atol=1e-9)
+        # The two paths sum the same float32 products in different orders: each entry may differ
+        # by a few units of rounding of the largest gradient, whatever the CPU's instructions.
+        torch.testing.assert_close(p.grad, g, rtol=1e-5, atol=F32_SUM_TOL * float(g.abs().max()))
     assert all(p.grad is not None for p in s.actor.parameters())
 
 
@@ -291,12 +299,15 @@ def test_targets_move_by_tau():
     assert _max_diff(online, online0) > 0  # the online networks did move
 
 
-@pytest.mark.parametrize("precision", ["float32", "bfloat16"])
-def test_each_head_learns_its_own_reward(precision):
-    """Only task j is ever rewarded: Q_j rises, every other head stays near zero."""
+@pytest.mark.parametrize("precision,options", [
+    ("float32", {}), ("bfloat16", {}),
+    ("float32", dict(learner="autograd", twin_critics=True, target_noise=0.2, actor_delay=2, n_step=1))])
+def test_each_head_learns_its_own_reward(precision, options):
+    """Only task j is ever rewarded: Q_j rises, every other head stays near zero (the fast
+    learner in both precisions, and the autograd learner with TD3's options)."""
     K, j = 4, 2
-    cfg = _small_config(critic_l2=0.0, gamma=0.5, precision=precision)
-    learner = Learner(cfg, OBS, ACT, K, seed=0)
+    cfg = _small_config(critic_l2=0.0, gamma=0.5, precision=precision, **options)
+    learner = make_learner(cfg, OBS, ACT, K, seed=0)
     g = _gen(7)
     obs = torch.randn(64, OBS, generator=g)
     rewards = torch.zeros(64, K)

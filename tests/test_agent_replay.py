@@ -15,6 +15,12 @@ def _fill(buf, n, start=0):
         buf.add(np.full(3, t), np.full(2, -t), np.arange(4) + 10 * t, np.full(3, t + 0.5), terminal=(t % 3 == 0))
 
 
+def _same(a, b) -> bool:
+    """Two batches hold equal tensors (and None in the same fields)."""
+    return all((x is None and y is None) or (x is not None and y is not None and torch.equal(x, y))
+               for x, y in zip(a, b))
+
+
 def test_wraparound_overwrites_oldest():
     buf = ReplayBuffer(5, obs_dim=3, action_dim=2, num_rewards=4, seed=0)
     _fill(buf, 7)
@@ -58,11 +64,9 @@ def test_state_dict_round_trip():
     other = ReplayBuffer(5, 3, 2, 4, seed=99)
     other.load_state_dict(state)
     assert len(other) == 5
-    for x, y in zip(buf.sample(8), other.sample(8)):
-        assert torch.equal(x, y)
+    assert _same(buf.sample(8), other.sample(8))
     _fill(buf, 2, start=7), _fill(other, 2, start=7)  # the ring position came along too
-    for x, y in zip(buf.sample(8), other.sample(8)):
-        assert torch.equal(x, y)
+    assert _same(buf.sample(8), other.sample(8))
     partial = ReplayBuffer(5, 3, 2, 4)
     _fill(partial, 2)
     assert partial.state_dict()["data"].shape[0] == 2  # only the filled part
@@ -76,8 +80,7 @@ def test_state_dict_loads_with_weights_only(tmp_path):
     torch.save(buf.state_dict(), tmp_path / "replay.pt")
     other = ReplayBuffer(5, 3, 2, 4)
     other.load_state_dict(torch.load(tmp_path / "replay.pt", weights_only=True))
-    for x, y in zip(buf.sample(8), other.sample(8)):
-        assert torch.equal(x, y)
+    assert _same(buf.sample(8), other.sample(8))
 
 
 def test_add_batch_equals_adds():

@@ -55,11 +55,21 @@ def test_same_seed_gives_bit_identical_metrics(tmp_path):
     assert comparable(a) != comparable(c)
 
 
-def test_resume_equals_an_uninterrupted_run(tmp_path):
-    whole = read_metrics(train(tiny(tmp_path / "whole"), progress=False))
-    train(tiny(tmp_path / "split", steps=400), progress=False)
-    resumed = read_metrics(train(tiny(tmp_path / "split", steps=800), resume=True, progress=False))
+LEARNING_OPTIONS = dict(n_step=3, target_clip=True, twin_critics=True, target_noise=0.2, actor_delay=2,
+                        exploration="gaussian", epsilon=0.1)
+
+
+@pytest.mark.parametrize("options", [{}, LEARNING_OPTIONS], ids=["paper", "learning-options"])
+def test_resume_equals_an_uninterrupted_run(tmp_path, options):
+    """Also with every learning option on (the autograd learner, its second critic and noise
+    generator, n-step sampling, the exploration's generators all come back from the checkpoint)."""
+    agent = AgentConfig(warmup=100, replay_size=5_000, **options)
+    whole = read_metrics(train(tiny(tmp_path / "whole", agent=agent), progress=False))
+    train(tiny(tmp_path / "split", steps=400, agent=agent), progress=False)
+    resumed = read_metrics(train(tiny(tmp_path / "split", steps=800, agent=agent), resume=True, progress=False))
     assert comparable(resumed) == comparable(whole)
+    config = json.loads((tmp_path / "whole" / "config.json").read_text())
+    assert config["agent"]["learner"] == ("autograd" if options else "fast")  # what "auto" resolved to
 
 
 @pytest.mark.parametrize("crash_at", [0, 400])

@@ -60,6 +60,73 @@ class OrnsteinUhlenbeck:
         self.x, self.rng = x.copy(), _restore_rng(state["rng"])
 
 
+class Gaussian:
+    """Independent noise `sigma N(0, I)` at every step (TD3's exploration); the same interface
+    as `OrnsteinUhlenbeck`."""
+
+    def __init__(self, action_dim: int, sigma: float = 0.2, rng: np.random.Generator | int | None = None):
+        if action_dim < 1 or sigma < 0:
+            raise ValueError(f"Gaussian noise needs action_dim >= 1 and sigma >= 0; got {action_dim}, {sigma}")
+        self.action_dim, self.sigma = action_dim, sigma
+        self.rng = _rng(rng)
+
+    def reset(self) -> None:
+        """Nothing to reset: the noise has no state between steps."""
+
+    def sample(self) -> np.ndarray:
+        return (self.sigma * self.rng.standard_normal(self.action_dim)).astype(np.float32)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        self.rng = _restore_rng(state["rng"])
+
+
+class Exploration:
+    """The behaviour's action from the followed head's greedy action: plus the noise process
+    (OU or Gaussian), and with probability `epsilon` a uniformly random action instead;
+    clipped to [-1, 1]. With `epsilon` 0 no random number is drawn for it, so the actions are
+    exactly the noise process's alone."""
+
+    def __init__(self, noise: OrnsteinUhlenbeck | Gaussian, epsilon: float = 0.0,
+                 rng: np.random.Generator | int | None = None):
+        if not 0.0 <= epsilon <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
+        self.noise, self.epsilon, self.rng = noise, float(epsilon), _rng(rng)
+
+    def reset(self) -> None:
+        """At the start of an episode."""
+        self.noise.reset()
+
+    def __call__(self, greedy: np.ndarray) -> np.ndarray:
+        """The action to take, float32, in [-1, 1]."""
+        action = greedy + self.noise.sample()
+        if self.epsilon > 0 and self.rng.random() < self.epsilon:
+            action = self.rng.uniform(-1.0, 1.0, size=np.shape(greedy))
+        return np.clip(action, -1.0, 1.0).astype(np.float32)
+
+    def state_dict(self) -> dict[str, Any]:
+        return {"noise": self.noise.state_dict(), "rng": self.rng.bit_generator.state}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if "noise" not in state:  # a checkpoint that held the OU process's state alone
+            self.noise.load_state_dict(state)
+            return
+        self.noise.load_state_dict(state["noise"])
+        self.rng = _restore_rng(state["rng"])
+
+
+def make_exploration(config, action_dim: int, seed: int) -> Exploration:
+    """The behaviour noise that an `AgentConfig` names, from generators derived from `seed`
+    (the OU process's is the one the training loop has always used)."""
+    if config.exploration == "gaussian":
+        noise = Gaussian(action_dim, config.gaussian_sigma, rng=np.random.default_rng([seed, 7]))
+    else:
+        noise = OrnsteinUhlenbeck(action_dim, config.ou_theta, config.ou_sigma, rng=np.random.default_rng([seed, 7]))
+    return Exploration(noise, config.epsilon, rng=np.random.default_rng([seed, 9]))
+
+
 class Schedule:
     """Base: follows `self.head`; subclasses decide when it changes."""
 

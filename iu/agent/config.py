@@ -7,6 +7,8 @@ import math
 
 CRITIC_FORMS = ("preactivation", "additive")
 PRECISIONS = ("auto", "float32", "bfloat16")
+LEARNERS = ("auto", "fast", "autograd")
+EXPLORATIONS = ("ou", "gaussian")
 AUTO_BFLOAT16_MIN_HEADS = 6
 """"auto" runs bfloat16 from this many heads on a CPU with bf16 matmul instructions. Measured on
 an AMX CPU (docs/performance.md): faster at K = 6, 7, 12, 18, 36, 43 (1.08-1.48x, 1 and 2
@@ -127,6 +129,67 @@ class AgentConfig:
     input and weight gradients, online and target actor) on bf16 copies of their inputs;
     parameters, optimiser state, the critic and the losses stay float32 (docs/performance.md)."""
 
+    n_step: int = 1
+    """n-step returns for every head (D4PG): each TD target sums up to n discounted rewards of
+    consecutive stored transitions and bootstraps from the state n steps on, never across an
+    episode's end (a time limit bootstraps there, a terminal does not). 1: the paper's one-step
+    target."""
+
+    target_clip: bool = False
+    """Clip every TD target to the range of a discounted return, `[reward_min, reward_max] /
+    (1 - gamma)` (HER's DDPG); it bounds the critics' overestimation."""
+
+    reward_min: float = 0.0
+    """The smallest per-step reward of any head (the playroom's tasks: 0), for `target_clip`."""
+
+    reward_max: float = 1.0
+    """The largest per-step reward of any head (the playroom's tasks: 1), for `target_clip`."""
+
+    twin_critics: bool = False
+    """TD3's clipped double Q: two critics per head, each regressing on the smaller of their two
+    targets; the actor follows the first (needs the autograd learner)."""
+
+    target_noise: float = 0.0
+    """TD3's target policy smoothing: the std of Gaussian noise added to the target actor's
+    actions in the TD target (clipped to +-target_noise_clip, then to [-1, 1]); 0 is off
+    (needs the autograd learner when > 0)."""
+
+    target_noise_clip: float = 0.5
+    """The bound of the target policy smoothing noise."""
+
+    actor_delay: int = 1
+    """TD3's delayed policy updates: the actor and the targets are updated every this many
+    critic steps (1: every update, as DDPG; > 1 needs the autograd learner)."""
+
+    exploration: str = "ou"
+    """Behaviour noise added to the followed head's action: "ou" (Ornstein-Uhlenbeck, the
+    paper's; ou_theta, ou_sigma) or "gaussian" (independent per step; gaussian_sigma)."""
+
+    gaussian_sigma: float = 0.2
+    """The std of the "gaussian" exploration noise, in action units ([-1, 1])."""
+
+    epsilon: float = 0.0
+    """The probability, at each step, of a uniformly random action instead of the noisy one
+    (either exploration)."""
+
+    learner: str = "auto"
+    """Which learner computes the updates: "fast" (hand-written backward passes and C kernels),
+    "autograd" (the same losses through plain PyTorch autograd, batched over heads: every
+    option works there), or "auto" (default): fast where it covers the options, else autograd,
+    with a message."""
+
+    def fast_path_gaps(self) -> list[str]:
+        """The options set here that the fast learner does not implement (empty: it covers this
+        configuration)."""
+        gaps = []
+        if self.twin_critics:
+            gaps.append("twin_critics")
+        if self.target_noise > 0:
+            gaps.append("target_noise")
+        if self.actor_delay > 1:
+            gaps.append("actor_delay")
+        return gaps
+
     def __post_init__(self) -> None:
         def positive_int(name: str) -> None:
             v = getattr(self, name)
@@ -143,7 +206,7 @@ class AgentConfig:
                 raise ValueError(f"AgentConfig.{name} must be in {lb}{lo}, {hi}{rb}, got {v!r}")
 
         for name in ("actor_hidden", "critic_hidden", "batch_size", "replay_size",
-                     "updates_per_step"):
+                     "updates_per_step", "n_step", "actor_delay"):
             positive_int(name)
         if isinstance(self.warmup, bool) or not isinstance(self.warmup, int) or self.warmup < 0:
             raise ValueError(f"AgentConfig.warmup must be a non-negative integer, got {self.warmup!r}")
@@ -157,6 +220,24 @@ class AgentConfig:
         number("tau", 0.0, 1.0, True, False)
         number("ou_theta", 0.0, math.inf, False, True)
         number("ou_sigma", 0.0, math.inf, False, True)
+        number("gaussian_sigma", 0.0, math.inf, False, True)
+        number("epsilon", 0.0, 1.0, False, False)
+        number("target_noise", 0.0, math.inf, False, True)
+        number("target_noise_clip", 0.0, math.inf, False, True)
+        number("reward_min", -math.inf, math.inf, True, True)
+        number("reward_max", -math.inf, math.inf, True, True)
+        if self.reward_min > self.reward_max:
+            raise ValueError(f"AgentConfig.reward_min ({self.reward_min}) must not exceed "
+                             f"reward_max ({self.reward_max})")
+        for name, allowed in (("learner", LEARNERS), ("exploration", EXPLORATIONS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"AgentConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        for name in ("target_clip", "twin_critics"):
+            if not isinstance(getattr(self, name), bool):
+                raise ValueError(f"AgentConfig.{name} must be true or false, got {getattr(self, name)!r}")
+        if self.learner == "fast" and self.fast_path_gaps():
+            raise ValueError(f"AgentConfig.learner 'fast' does not implement {', '.join(self.fast_path_gaps())}; "
+                             f"use learner 'autograd' (or 'auto')")
         if self.critic_form not in CRITIC_FORMS:
             raise ValueError(f"AgentConfig.critic_form must be one of {CRITIC_FORMS}, "
                              f"got {self.critic_form!r}")

@@ -13,7 +13,7 @@ import torch
 
 from iu.agent import kernels
 from iu.agent.config import AgentConfig, check_device, resolve_precision
-from iu.agent.losses import actor_loss, actor_loss_grad, td_loss, td_target
+from iu.agent.losses import actor_loss, actor_loss_grad, return_bounds, td_loss, td_target
 from iu.agent.networks import Actor, Critic
 from iu.agent.replay import Batch
 
@@ -63,6 +63,15 @@ def _adam(params, lr: float, **kw) -> torch.optim.Adam:
         return torch.optim.Adam(params, lr=lr, fused=True, **kw)
     except (RuntimeError, ValueError):  # a device without a fused kernel
         return torch.optim.Adam(params, lr=lr, foreach=True, **kw)
+
+
+def critic_adam_groups(critic: Critic, l2: float) -> list[dict]:
+    """The critic's Adam parameter groups: the weight matrices with L2 decay, the biases without."""
+    weights = {id(p) for p in critic.weight_matrices()}
+    return [
+        {"params": [p for p in critic.parameters() if id(p) in weights], "weight_decay": l2},
+        {"params": [p for p in critic.parameters() if id(p) not in weights], "weight_decay": 0.0},
+    ]
 
 
 class AdamStepper:
@@ -217,7 +226,8 @@ class AdamStepper:
 
 
 class Learner:
-    """Owns a `TrainingState` and updates it from replayed batches.
+    """Owns a `TrainingState` and updates it from replayed batches (the fast path: hand-written
+    backward passes and C kernels; `AutogradLearner` is the same update through autograd).
 
     `update` does, in order: the critic step (eq. 2-3, every head regressing on the replayed
     action with its own reward and its own target), the actor step (eq. 4, summed over heads,
@@ -227,6 +237,8 @@ class Learner:
     target or parameters). Deterministic on the CPU given `seed` (networks are initialised
     from their own generator; updates draw no random numbers).
     """
+
+    kind = "fast"
 
     def __init__(self, config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0):
         for name, v in (("obs_dim", obs_dim), ("action_dim", action_dim), ("num_heads", num_heads)):
@@ -241,15 +253,14 @@ class Learner:
         critic = Critic(obs_dim, action_dim, num_heads, config.critic_hidden, config.critic_form,
                         generator=gen).to(self.device)
         self.precision = resolve_precision(config.precision, self.num_heads, config.device)
+        # The TD targets' clipping range (AgentConfig.target_clip), or None.
+        self.target_bounds = return_bounds(config.reward_min, config.reward_max, config.gamma) \
+            if config.target_clip else None
         actor.matmul_dtype = torch.bfloat16 if self.precision == "bfloat16" else None
         target_actor, target_critic = copy.deepcopy(actor), copy.deepcopy(critic)
         for p in (*target_actor.parameters(), *target_critic.parameters()):
             p.requires_grad_(False)
-        weights = {id(p) for p in critic.weight_matrices()}
-        critic_groups = [
-            {"params": [p for p in critic.parameters() if id(p) in weights], "weight_decay": config.critic_l2},
-            {"params": [p for p in critic.parameters() if id(p) not in weights], "weight_decay": 0.0},
-        ]
+        critic_groups = critic_adam_groups(critic, config.critic_l2)
         self.state = TrainingState(
             actor=actor, critic=critic, target_actor=target_actor, target_critic=target_critic,
             actor_opt=_adam(actor.parameters(), config.actor_lr),
@@ -295,13 +306,13 @@ class Learner:
         `.item()` when logging.
         """
         s, cfg = self.state, self.config
-        obs, action, rewards, next_obs, terminal = batch
+        obs, action, rewards, next_obs, terminal = batch[:5]
         # Target Q'_i(s', mu'_i(s')) of every head at its own target action (eq. 2).
         next_q = s.target_critic.forward_train(
             next_obs, s.target_actor.forward_train(next_obs, self._target_w3_shadow)[0])[0]
 
         # Critic step (eq. 2-3): every head at the same replayed action a_j.
-        y = td_target(rewards, next_q, 1.0 - terminal, cfg.gamma)
+        y = td_target(rewards, next_q, 1.0 - terminal, cfg.gamma, batch.steps, self.target_bounds)
         q, critic_grads = s.critic.td_step(obs, action, y)
         c_loss = td_loss(q, y)
         self._critic_step.step(critic_grads)  # and its soft target update

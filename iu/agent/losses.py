@@ -10,13 +10,31 @@ import torch
 
 
 def td_target(rewards: torch.Tensor, next_q_target: torch.Tensor, discount_mask: torch.Tensor,
-              gamma: float) -> torch.Tensor:
+              gamma: float, steps: torch.Tensor | None = None,
+              clip: tuple[float, float] | None = None) -> torch.Tensor:
     """`y_j^i = r_j^i + gamma * m_j * Q'_i(s_{j+1}, mu'_i(s_{j+1}))`, (B, K) (eq. 2).
 
     `discount_mask` m_j is 0 after a true terminal and 1 otherwise, including a time-limit
     truncation, which bootstraps. Shape (B,) or (B, 1): one per transition, shared by the heads.
+
+    n-step returns (`steps` n_j, (B,)): `rewards` holds `sum_{k < n_j} gamma^k r_{j+k}`, the
+    next state is `s_{j+n_j}`, and the bootstrap is discounted by `gamma^n_j`. `clip` (lo, hi)
+    clips every target to the range of the return, `[r_min, r_max] / (1 - gamma)`
+    (`return_bounds`), as HER's DDPG does.
     """
-    return rewards + gamma * discount_mask.reshape(-1, 1) * next_q_target
+    discount = gamma * discount_mask.reshape(-1, 1) if steps is None else \
+        torch.pow(gamma, steps.reshape(-1, 1)) * discount_mask.reshape(-1, 1)
+    y = rewards + discount * next_q_target
+    return y if clip is None else y.clamp_(clip[0], clip[1])
+
+
+def return_bounds(reward_min: float, reward_max: float, gamma: float) -> tuple[float, float]:
+    """The range of a discounted return `sum_k gamma^k r_k` with every `r_k` in [reward_min,
+    reward_max], over any horizon: `[min(0, r_min), max(0, r_max)] / (1 - gamma)` (a return
+    that ends early sums fewer rewards, so 0 is in range too)."""
+    if gamma >= 1.0:
+        return (-float("inf") if reward_min < 0 else 0.0, float("inf") if reward_max > 0 else 0.0)
+    return min(0.0, reward_min) / (1.0 - gamma), max(0.0, reward_max) / (1.0 - gamma)
 
 
 def td_loss(q: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -29,14 +47,15 @@ def td_loss(q: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
 
 
 def critic_loss(q: torch.Tensor, rewards: torch.Tensor, next_q_target: torch.Tensor,
-                discount_mask: torch.Tensor, gamma: float) -> torch.Tensor:
+                discount_mask: torch.Tensor, gamma: float, steps: torch.Tensor | None = None,
+                clip: tuple[float, float] | None = None) -> torch.Tensor:
     """`(1/B) sum_j sum_i (delta_j^i)^2` (eq. 2-3): `td_loss` at the targets `td_target`.
 
     `q` (B, K) is every head's critic at the same replayed action `Q_i(s_j, a_j)`; `rewards`
     (B, K) holds head i's own reward in column i; `next_q_target` (B, K) is
     `Q'_i(s_{j+1}, mu'_i(s_{j+1}))` from the target networks (no gradient flows into it).
     """
-    return td_loss(q, td_target(rewards, next_q_target.detach(), discount_mask, gamma))
+    return td_loss(q, td_target(rewards, next_q_target.detach(), discount_mask, gamma, steps, clip))
 
 
 def actor_loss(q_at_own_actions: torch.Tensor) -> torch.Tensor:

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from iu.agent.config import AgentConfig
-from iu.agent.losses import actor_loss, critic_loss
+from iu.agent.losses import actor_loss, critic_loss, return_bounds
 from iu.agent.networks import Actor, Critic
 from iu.agent.replay import Batch
 
@@ -46,7 +46,8 @@ def critic_forward(critic: Critic, obs: torch.Tensor, action: torch.Tensor) -> t
 class ReferenceLearner:
     """The update of `iu.agent.learner.Learner`, written the plain way: per-head loops, default
     (per-parameter) Adam, the actor loss backpropagated into everything (the critic's gradients
-    are discarded by its next `zero_grad`), a per-parameter soft update loop."""
+    are discarded by its next `zero_grad`), a per-parameter soft update loop. n-step batches
+    and clipped targets as `AgentConfig` says; not the autograd learner's TD3 options."""
 
     def __init__(self, config: AgentConfig, actor: Actor, critic: Critic):
         self.config = config
@@ -61,10 +62,12 @@ class ReferenceLearner:
 
     def update(self, batch: Batch) -> dict[str, float]:
         cfg = self.config
-        obs, action, rewards, next_obs, terminal = batch
+        obs, action, rewards, next_obs, terminal = batch[:5]
+        clip = return_bounds(cfg.reward_min, cfg.reward_max, cfg.gamma) if cfg.target_clip else None
         with torch.no_grad():
             next_q = critic_forward(self.target_critic, next_obs, actor_forward(self.target_actor, next_obs))
-        c_loss = critic_loss(critic_forward(self.critic, obs, action), rewards, next_q, 1.0 - terminal, cfg.gamma)
+        c_loss = critic_loss(critic_forward(self.critic, obs, action), rewards, next_q, 1.0 - terminal, cfg.gamma,
+                             batch.steps, clip)
         self.critic_opt.zero_grad()
         c_loss.backward()
         self.critic_opt.step()

@@ -1,4 +1,5 @@
-"""Uniform replay of `(s, a, r_vector, s', terminal)` (paper section 2), a preallocated ring."""
+"""Uniform replay of `(s, a, r_vector, s', terminal)` (paper section 2), a preallocated ring,
+optionally sampled as n-step returns (D4PG, Barth-Maron et al. 2018)."""
 
 from __future__ import annotations
 
@@ -16,11 +17,19 @@ class Batch(NamedTuple):
     rewards: torch.Tensor  # (B, K), every task's reward
     next_obs: torch.Tensor  # (B, obs_dim)
     terminal: torch.Tensor  # (B,), 1.0 at a true terminal; 0.0 otherwise, time-limit truncation included
+    steps: torch.Tensor | None = None
+    """(B,) float: how many rewards `rewards` sums (an n-step return's n_j, at most the replay's
+    n_step; fewer where the episode or the stored stream ends first), so the bootstrap from
+    `next_obs` is discounted by gamma^steps; None means one-step transitions."""
 
     @property
     def discount_mask(self) -> torch.Tensor:
         """1 - terminal: 0 where the return ends, 1 where it bootstraps."""
         return 1.0 - self.terminal
+
+    def to(self, device: str | torch.device) -> "Batch":
+        """The same batch on `device`."""
+        return Batch(*(None if t is None else t.to(device) for t in self))
 
 
 class ReplayBuffer:
@@ -29,20 +38,29 @@ class ReplayBuffer:
 
     All fields live in one float32 array, one row per transition, so that a sample is one
     vectorised gather and one tensor, split into views.
+
+    With `n_step` > 1 a sampled transition j carries the n-step return of every head,
+    `sum_{k < n_j} gamma^k r_{j+k}`, the observation `s_{j+n_j}` to bootstrap from, and
+    `steps` = n_j: n_j = n_step, or fewer where the episode ends first (the transition stored
+    with `last`: a time limit, which still bootstraps, or a terminal, which does not) or where
+    the newest stored transition is reached. A return never crosses an episode boundary.
     """
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, num_rewards: int,
-                 seed: int = 0, device: str | torch.device = "cpu"):
+                 seed: int = 0, device: str | torch.device = "cpu", n_step: int = 1, gamma: float = 0.99):
         for name, v in (("capacity", capacity), ("obs_dim", obs_dim), ("action_dim", action_dim),
-                        ("num_rewards", num_rewards)):
+                        ("num_rewards", num_rewards), ("n_step", n_step)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"ReplayBuffer {name} must be a positive integer, got {v!r}")
+        if not 0.0 <= gamma <= 1.0:
+            raise ValueError(f"ReplayBuffer gamma must be in [0, 1], got {gamma!r}")
         self.capacity, self.obs_dim, self.action_dim, self.num_rewards = (
             int(capacity), int(obs_dim), int(action_dim), int(num_rewards))
+        self.n_step, self.gamma = int(n_step), float(gamma)
         self.device = torch.device(device)
         o, a, k = self.obs_dim, self.action_dim, self.num_rewards
-        # Column layout: obs | action | rewards | next_obs | terminal.
-        self._widths = [o, a, k, o, 1]
+        # Column layout: obs | action | rewards | next_obs | terminal | last (episode's last step).
+        self._widths = [o, a, k, o, 1, 1]
         self._cols = [int(c) for c in np.cumsum([0, *self._widths])]
         self._data = np.zeros((self.capacity, self._cols[-1]), dtype=np.float32)  # lazily paged
         self._scratch = np.zeros(self._cols[-1], dtype=np.float32)
@@ -53,8 +71,10 @@ class ReplayBuffer:
     def __len__(self) -> int:
         return self._size
 
-    def add(self, obs, action, rewards, next_obs, terminal: bool = False) -> None:
-        """Store one transition; the oldest is overwritten when the ring is full."""
+    def add(self, obs, action, rewards, next_obs, terminal: bool = False, last: bool | None = None) -> None:
+        """Store one transition; the oldest is overwritten when the ring is full. `last`: the
+        episode ends with it (a terminal or a time limit; default: `terminal`), so that no
+        n-step return runs past it into the next episode."""
         # Built in a scratch row first: a wrong shape raises (from NumPy, a ValueError) before
         # anything in the ring changes.
         row, c = self._scratch, self._cols
@@ -63,18 +83,22 @@ class ReplayBuffer:
         row[c[2]:c[3]] = rewards
         row[c[3]:c[4]] = next_obs
         row[c[4]] = 1.0 if terminal else 0.0
+        row[c[5]] = 1.0 if (terminal if last is None else last) else 0.0
         self._data[self._pos] = row
         self._pos = (self._pos + 1) % self.capacity
         self._size = min(self._size + 1, self.capacity)
 
-    def add_batch(self, obs, action, rewards, next_obs, terminal) -> None:
-        """Store N transitions at once (arrays with a leading N axis), in order."""
+    def add_batch(self, obs, action, rewards, next_obs, terminal, last=None) -> None:
+        """Store N transitions at once (arrays with a leading N axis), in order (`last` as in
+        `add`, default `terminal`)."""
+        last = terminal if last is None else last
         rows = np.concatenate([
             np.asarray(obs, np.float32).reshape(-1, self.obs_dim),
             np.asarray(action, np.float32).reshape(-1, self.action_dim),
             np.asarray(rewards, np.float32).reshape(-1, self.num_rewards),
             np.asarray(next_obs, np.float32).reshape(-1, self.obs_dim),
             np.asarray(terminal, np.float32).reshape(-1, 1),
+            np.asarray(last, np.float32).reshape(-1, 1),
         ], axis=1)
         n = len(rows)
         start = self._pos
@@ -91,11 +115,42 @@ class ReplayBuffer:
         if self._size == 0:
             raise ValueError("cannot sample from an empty ReplayBuffer")
         idx = self._rng.integers(0, self._size, size=batch_size)
+        if self.n_step > 1:
+            return self._sample_n_step(idx)
         t = torch.from_numpy(self._data[idx])  # one gather, one tensor
         if self.device.type != "cpu":
             t = t.to(self.device, non_blocking=True)
-        obs, action, rewards, next_obs, terminal = torch.split(t, self._widths, dim=1)
+        obs, action, rewards, next_obs, terminal, _ = torch.split(t, self._widths, dim=1)
         return Batch(obs, action, rewards, next_obs, terminal[:, 0])
+
+    def _sample_n_step(self, idx: np.ndarray) -> Batch:
+        """The n-step returns from the transitions at storage rows `idx` (see the class)."""
+        c, cap = self._cols, self.capacity
+        rows = self._data[idx]  # transition j: its obs and action, and the running fields below
+        newest = (self._pos - 1) % cap
+        rewards = rows[:, c[2]:c[3]].copy()
+        end = idx.copy()  # storage row of the transition whose next_obs is bootstrapped from
+        steps = np.ones(len(idx), dtype=np.float32)
+        going = (rows[:, c[5]] == 0.0) & (idx != newest)
+        scale = 1.0
+        for _ in range(1, self.n_step):
+            if not going.any():
+                break
+            scale *= self.gamma
+            nxt = (end + 1) % cap
+            following = self._data[nxt[going]]
+            rewards[going] += scale * following[:, c[2]:c[3]]
+            end[going] = nxt[going]
+            steps[going] += 1.0
+            still = (following[:, c[5]] == 0.0) & (nxt[going] != newest)
+            going[going] = still
+        final = self._data[end]
+        out = np.concatenate([rows[:, c[0]:c[2]], rewards, final[:, c[3]:c[5]], steps[:, None]], axis=1)
+        t = torch.from_numpy(out)
+        if self.device.type != "cpu":
+            t = t.to(self.device, non_blocking=True)
+        obs, action, rewards_t, next_obs, terminal, steps_t = torch.split(t, self._widths, dim=1)
+        return Batch(obs, action, rewards_t, next_obs, terminal[:, 0], steps_t[:, 0])
 
     def state_dict(self) -> dict[str, Any]:
         """The filled rows (in storage order, one float32 tensor), the ring position and the
@@ -132,6 +187,8 @@ class ReplayBuffer:
         data = state["data"]
         data = data.numpy() if isinstance(data, torch.Tensor) else np.asarray(data, dtype=np.float32)
         size, pos = int(state["size"]), int(state["pos"])
+        if data.ndim == 2 and data.shape == (size, self._data.shape[1] - 1):
+            data = self._with_last_column(data, pos)  # written before the `last` column existed
         if data.shape != (size, self._data.shape[1]) or not 0 <= pos < self.capacity or size > self.capacity:
             raise ValueError("ReplayBuffer state is inconsistent (data shape, size or pos)")
         rng = np.random.default_rng()
@@ -140,3 +197,14 @@ class ReplayBuffer:
         if self._size > size:  # rows past `size` are never sampled; clear only what was written
             self._data[size:self._size] = 0.0
         self._pos, self._size, self._rng = pos, size, rng
+
+    def _with_last_column(self, data: np.ndarray, pos: int) -> np.ndarray:
+        """Rows of the layout without `last`, with it added: a transition ends its episode where
+        it is terminal or the next stored one does not start from its next_obs (a reset). The
+        newest ends one too: the training loop checkpoints only at episode boundaries."""
+        c = self._cols
+        following = np.roll(data, -1, axis=0)  # storage order: row i + 1 follows row i, ring wrap included
+        breaks = (data[:, c[3]:c[4]] != following[:, c[0]:c[1]]).any(axis=1) | (data[:, c[4]] != 0)
+        newest = (pos - 1) % len(data) if len(data) == self.capacity else len(data) - 1
+        breaks[newest] = True  # its successor is not stored yet
+        return np.concatenate([data, breaks[:, None].astype(np.float32)], axis=1)

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import csv
 import dataclasses
+import functools
 import io
 import json
 import math
@@ -69,6 +70,7 @@ class RunData:
     step: np.ndarray  # (E,)
     reward: np.ndarray  # (E, K)
     success: np.ndarray  # (E, K)
+    scale: float | None = None  # the arena scale the run trained in (None: the preset's)
 
     @property
     def name(self) -> str:
@@ -113,6 +115,7 @@ def load_run_data(run_dir: str | Path) -> RunData:
         step=np.array([r["step"] for r in rows], dtype=np.int64),
         reward=np.array([r["test_reward"] for r in rows], dtype=float).reshape(len(rows), k),
         success=np.array([r["test_success"] for r in rows], dtype=float).reshape(len(rows), k),
+        scale=config.get("scale"),
     )
 
 
@@ -272,8 +275,25 @@ def _finish_axes(ax, any_partial: bool, fig) -> None:
     fig.text(0.5, -0.01, note, ha="center", va="top", fontsize=7, color="0.35")
 
 
-def plot_intentional(runs: list[RunData], out_dir: Path, schedule: str) -> list[Path]:
-    """Figures 3/5: the intentional task's test reward, one curve per task count."""
+def scripted_reference(run: RunData):
+    """The scripted pusher's level (`iu.experiments.scripted`) on a run's intentional task in
+    its scene, or None where the pusher does not solve that task."""
+    return _scripted_reference(run.experiment, run.intentional_task, run.scale)
+
+
+@functools.lru_cache(maxsize=32)
+def _scripted_reference(experiment: str, task: str, scale: float | None):
+    from iu.experiments.scripted import scripted_level
+
+    try:
+        return scripted_level(experiment, task, scale=scale)
+    except ValueError:
+        return None
+
+
+def plot_intentional(runs: list[RunData], out_dir: Path, schedule: str, reference=None) -> list[Path]:
+    """Figures 3/5: the intentional task's test reward, one curve per task count; `reference`
+    (a `ScriptedLevel`) is drawn as a dashed line, what a scripted pusher attains."""
     groups = {k: v for k, v in _group(runs).items() if k[0] == schedule}
     first = next(iter(groups.values()))[0]
     fig = _figure(6.4, 4.2)
@@ -281,6 +301,9 @@ def plot_intentional(runs: list[RunData], out_dir: Path, schedule: str) -> list[
     any_partial = False
     for i, ((_, tasks), group) in enumerate(sorted(groups.items(), key=lambda kv: kv[0][1])):
         any_partial |= _draw_curve(ax, aggregate(group), curve_label(tasks), f"C{i}")
+    if reference is not None:
+        ax.axhline(reference.reward, color="0.3", linestyle="--", linewidth=1.0,
+                   label=f"scripted pusher ({reference.reward:.2f}, {reference.episodes} episodes)")
     title = f"{first.experiment}: {first.intentional_task}"
     if schedule != "fixed":
         title += f" (schedule {schedule})"
@@ -529,12 +552,14 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None,
 
 
 def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None,
-               run: str | Path | None = None, max_step: int | None = None) -> list[Path]:
+               run: str | Path | None = None, max_step: int | None = None,
+               scripted: bool = True) -> list[Path]:
     """Every figure and the summary of a sweep folder; returns the files written.
 
     `out_dir` defaults to `<sweep_dir>/plots`; `run` picks the run of the per-head figure
     (default: the largest task count, seed 0, of the first schedule); `max_step` leaves out
-    the evaluations after that step (every run cut to one budget)."""
+    the evaluations after that step (every run cut to one budget); `scripted`: draw the
+    scripted pusher's level in the intentional-task figures (50 test episodes, a few seconds)."""
     sweep_dir = Path(sweep_dir)
     if max_step is not None and (isinstance(max_step, bool) or not isinstance(max_step, int) or max_step < 0):
         raise ValueError(f"max_step must be a non-negative integer, got {max_step!r}")
@@ -547,8 +572,9 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None,
     out = Path(out_dir) if out_dir is not None else sweep_dir / "plots"
     out.mkdir(parents=True, exist_ok=True)
     written: list[Path] = []
+    reference = scripted_reference(runs[0]) if scripted else None
     for schedule in _schedules(runs):
-        written += plot_intentional(runs, out, schedule)
+        written += plot_intentional(runs, out, schedule, reference)
     written += plot_schedules(runs, out)
     if run is not None:
         written += plot_run(run, out, max_step)
@@ -582,6 +608,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    "largest task count, seed 0)")
     p.add_argument("--max-step", type=int, metavar="S", help="leave out evaluations after step S "
                    "(compare every run at one budget)")
+    p.add_argument("--no-scripted", dest="scripted", action="store_false",
+                   help="leave out the scripted pusher's reference line (it runs 50 test episodes)")
     return p
 
 
@@ -591,7 +619,7 @@ def main(args: argparse.Namespace) -> int:
     if (target / CONFIG_NAME).is_file():
         files = plot_run(target, args.out, args.max_step)
     else:
-        files = plot_sweep(target, args.out, args.run, args.max_step)
+        files = plot_sweep(target, args.out, args.run, args.max_step, scripted=args.scripted)
     for path in files:
         print(path)
     return 0

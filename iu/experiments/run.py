@@ -33,7 +33,7 @@ class LoadedRun:
 
 def load_run(path: str | Path) -> LoadedRun:
     """Load a run folder written by `iu train`; a clear error if it is not one."""
-    from iu.agent import Learner
+    from iu.agent import make_learner
     from iu.agent.config import device_problem
 
     path = Path(path)
@@ -46,7 +46,7 @@ def load_run(path: str | Path) -> LoadedRun:
     agent = config.agent
     if device_problem(agent.device):  # trained on a GPU, looked at on a machine without one
         agent = dataclasses.replace(agent, device="cpu")
-    learner = Learner(
+    learner = make_learner(
         agent, env.observation_space.shape[0], env.action_space.shape[0], len(task_names),
         seed=config.seed,
     )

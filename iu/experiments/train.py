@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from iu.agent import AgentConfig, Learner, OrnsteinUhlenbeck, ReplayBuffer, make_schedule
+from iu.agent import AgentConfig, ReplayBuffer, make_exploration, make_learner, make_schedule, resolve_learner
 from iu.agent.behaviour import check_schedule_name
 from iu.agent.config import check_device, resolve_precision
 from iu.experiments import presets
@@ -109,7 +109,8 @@ class TrainConfig:
         out = self.out or f"runs/{self.experiment}-k{tasks}-s{self.seed}"
         scale = self.scale if self.scale is not None else experiment.scale
         agent = dataclasses.replace(self.agent, precision=resolve_precision(self.agent.precision, tasks,
-                                                                            self.agent.device))
+                                                                            self.agent.device),
+                                    learner=resolve_learner(self.agent))
         return dataclasses.replace(self, tasks=tasks, out=out, scale=scale, intentional=intentional, agent=agent)
 
     def stream(self) -> list[str]:
@@ -212,13 +213,13 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
     action_dim = env.action_space.shape[0]
     agent_cfg = config.agent
 
-    learner = Learner(agent_cfg, obs_dim, action_dim, num_heads, seed=config.seed)
+    learner = make_learner(agent_cfg, obs_dim, action_dim, num_heads, seed=config.seed)
     # Preallocated at full size; its pages are only touched as it fills.
     replay = ReplayBuffer(
         agent_cfg.replay_size, obs_dim, action_dim, num_heads, seed=config.seed, device=agent_cfg.device,
+        n_step=agent_cfg.n_step, gamma=agent_cfg.gamma,
     )
-    noise = OrnsteinUhlenbeck(action_dim, agent_cfg.ou_theta, agent_cfg.ou_sigma,
-                              rng=np.random.default_rng([config.seed, 7]))
+    noise = make_exploration(agent_cfg, action_dim, config.seed)
     schedule = make_schedule(config.schedule, num_heads, intentional, np.random.default_rng([config.seed, 8]))
     # The test episodes' physics in as many threads as the learner has (a sweep's worker: 1).
     evaluator = Evaluator(make_env, num_heads, intentional, config.eval_episodes,
@@ -249,17 +250,17 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
     from torch.utils.tensorboard import SummaryWriter
 
     writer = SummaryWriter(str(run_dir / "tb"), purge_step=step if step else None)
-    bar = _progress(progress, config.steps, step, f"{num_heads} tasks, {learner.precision}")
+    bar = _progress(progress, config.steps, step, f"{num_heads} tasks, {learner.precision}, {learner.kind}")
     last_test = metrics_rows[-1]["test_reward"][intentional] if metrics_rows else float("nan")
     episode_t = 0
     train_reward_sum, train_steps = 0.0, 0
     losses: dict[str, float] = {}
-    loss_count = 0
+    loss_counts: dict[str, int] = {}
     start = time.perf_counter()
 
     def evaluate_log_checkpoint() -> float:
         """Test every head, append a metrics row, and checkpoint at an episode boundary."""
-        nonlocal evaluations, train_reward_sum, train_steps, losses, loss_count
+        nonlocal evaluations, train_reward_sum, train_steps, losses, loss_counts
         evaluations += 1
         result = evaluator.run(learner.act, seed=_eval_seed(config.seed, evaluations))
         wall = wall_offset + time.perf_counter() - start
@@ -267,14 +268,14 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
             "step": step,
             "wall_s": round(wall, 3),
             "train_reward": train_reward_sum / train_steps if train_steps else None,
-            **{k: float(v) / loss_count for k, v in losses.items()},
+            **{k: float(v) / loss_counts[k] for k, v in losses.items()},
             **result.as_dict(),
         }
         metrics_rows.append(row)
         with metrics_file.open("a") as handle:
             handle.write(json.dumps(row) + "\n")
         _log_tensorboard(writer, row, env.task_names, intentional)
-        train_reward_sum, train_steps, losses, loss_count = 0.0, 0, {}, 0
+        train_reward_sum, train_steps, losses, loss_counts = 0.0, 0, {}, {}
         if episode_t == 0:  # at an episode boundary: a resume continues exactly from here
             save_checkpoint(ckpt_path, {
                 "step": step,
@@ -295,15 +296,15 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
             obs, _ = env.reset()
             noise.reset()
             head = schedule.start_episode(obs, learner)
-        # Act: the behaviour head's greedy action plus temporally correlated noise.
-        action = learner.act(obs[None], head)[0] + noise.sample()
-        action = np.clip(action, -1.0, 1.0).astype(np.float32)
+        # Act: the behaviour head's greedy action plus exploration noise (OU: temporally correlated).
+        action = noise(learner.act(obs[None], head)[0])
         next_obs, _, _, _, info = env.step(action)
         rewards = info["rewards"]
         episode_t += 1
         step += 1
-        # The time limit truncates; it is not a terminal state, so the target bootstraps.
-        replay.add(obs, action, rewards, next_obs, False)
+        # The time limit truncates; it is not a terminal state, so the target bootstraps (and no
+        # n-step return runs past it).
+        replay.add(obs, action, rewards, next_obs, False, last=episode_t == episode_steps)
         train_reward_sum += float(rewards[intentional])
         train_steps += 1
         head = schedule.step(rewards)
@@ -317,7 +318,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
                 out = learner.update(replay.sample(agent_cfg.batch_size))
                 for key, value in out.items():
                     losses[key] = losses.get(key, 0.0) + value
-                loss_count += 1
+                    loss_counts[key] = loss_counts.get(key, 0) + 1
 
         if step % config.eval_every == 0 or step == config.steps:
             last_test = evaluate_log_checkpoint()

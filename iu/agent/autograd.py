@@ -1,0 +1,145 @@
+"""The IU update through plain PyTorch autograd, batched over heads: every option of
+`AgentConfig` works here, so a new idea is a few lines in `AutogradLearner.update`.
+
+The fast `Learner` (hand-written backward passes, C kernels) is a specialisation of this update
+for the options it covers (`AgentConfig.fast_path_gaps`); the tests hold the two equal there.
+"""
+
+from __future__ import annotations
+
+import copy
+import sys
+from typing import Any
+
+import torch
+
+from iu.agent.config import AgentConfig
+from iu.agent.learner import Learner, _adam, critic_adam_groups
+from iu.agent.losses import actor_loss, td_loss, td_target
+from iu.agent.networks import Critic
+from iu.agent.replay import Batch
+
+
+def resolve_learner(config: AgentConfig) -> str:
+    """The learner that `config.learner` names: "auto" is "fast" unless the config sets an
+    option that only the autograd learner implements."""
+    if config.learner != "auto":
+        return config.learner
+    return "autograd" if config.fast_path_gaps() else "fast"
+
+
+def make_learner(config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0,
+                 announce: bool = False) -> Learner:
+    """The learner `resolve_learner(config)` names; with `announce`, one line on stderr when
+    "auto" falls back to autograd (and why)."""
+    kind = resolve_learner(config)
+    if announce and config.learner == "auto" and kind == "autograd":
+        print(f"iu: the fast learner does not implement {', '.join(config.fast_path_gaps())}; "
+              f"training with the autograd learner", file=sys.stderr)
+    cls = AutogradLearner if kind == "autograd" else Learner
+    return cls(config, obs_dim, action_dim, num_heads, seed=seed)
+
+
+class AutogradLearner(Learner):
+    """`Learner`'s networks, targets, optimisers, acting and checkpoints, with `update` written
+    as the losses through autograd (the networks' `forward`). Adds, as `AgentConfig` asks:
+    twin critics with clipped double Q, target policy smoothing and delayed actor updates
+    (TD3, Fujimoto et al. 2018); n-step returns and clipped targets as the fast learner.
+
+    Deterministic on the CPU given `seed`: the smoothing noise comes from its own generator,
+    saved in checkpoints."""
+
+    kind = "autograd"
+
+    def __init__(self, config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0):
+        super().__init__(config, obs_dim, action_dim, num_heads, seed=seed)
+        self.critic2 = self.target_critic2 = self.critic2_opt = None
+        if config.twin_critics:
+            gen = torch.Generator().manual_seed(int(seed) + 7919)  # its own initialisation
+            self.critic2 = Critic(obs_dim, action_dim, num_heads, config.critic_hidden, config.critic_form,
+                                  generator=gen).to(self.device)
+            self.target_critic2 = copy.deepcopy(self.critic2)
+            for p in self.target_critic2.parameters():
+                p.requires_grad_(False)
+            self.critic2_opt = _adam(critic_adam_groups(self.critic2, config.critic_l2), config.critic_lr)
+        self.noise_gen = torch.Generator(device=self.device).manual_seed(int(seed) + 104729)
+
+    def _critics(self) -> list[tuple[Critic, Critic, torch.optim.Adam]]:
+        s = self.state
+        pairs = [(s.critic, s.target_critic, s.critic_opt)]
+        if self.critic2 is not None:
+            pairs.append((self.critic2, self.target_critic2, self.critic2_opt))
+        return pairs
+
+    def update(self, batch: Batch, *, as_tensors: bool = False) -> dict[str, Any]:
+        """One update from `batch` (see `Learner.update`): the critic step(s), then, every
+        `actor_delay` updates, the actor step through the first critic and the soft update of
+        every target."""
+        s, cfg = self.state, self.config
+        obs, action, rewards, next_obs, terminal = batch[:5]
+        critics = self._critics()
+        with torch.no_grad():
+            next_action = s.target_actor(next_obs)  # (B, K, A): every head's own target action
+            if cfg.target_noise > 0:
+                noise = torch.randn(next_action.shape, generator=self.noise_gen, device=self.device)
+                noise = noise.mul_(cfg.target_noise).clamp_(-cfg.target_noise_clip, cfg.target_noise_clip)
+                next_action = (next_action + noise).clamp_(-1.0, 1.0)
+            next_q = critics[0][1](next_obs, next_action)
+            for _, target, _ in critics[1:]:  # clipped double Q: the smaller target per head
+                next_q = torch.minimum(next_q, target(next_obs, next_action))
+            y = td_target(rewards, next_q, 1.0 - terminal, cfg.gamma, batch.steps, self.target_bounds)
+
+        # Critic step(s) (eq. 2-3): every head at the same replayed action, towards the same y.
+        c_loss = q = None
+        for critic, _, opt in critics:
+            q_i = critic(obs, action)
+            loss = td_loss(q_i, y)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if c_loss is None:
+                c_loss, q = loss.detach(), q_i.detach()
+
+        # Actor step (eq. 4) through the updated first critic; its parameters get no gradient.
+        a_loss = None
+        if s.num_updates % cfg.actor_delay == 0:
+            a_loss = actor_loss(s.critic(obs, s.actor(obs)))
+            actor_params = list(s.actor.parameters())
+            grads = torch.autograd.grad(a_loss, actor_params)
+            for p, g in zip(actor_params, grads):
+                p.grad = g
+            s.actor_opt.step()
+            with torch.no_grad():
+                nets = [(s.actor, s.target_actor)] + [(c, t) for c, t, _ in critics]
+                for net, target in nets:
+                    torch._foreach_lerp_(list(target.parameters()), list(net.parameters()), cfg.tau)
+            a_loss = a_loss.detach()
+            self.refresh_shadows()  # the bf16 copies of W3 that the fast path's acting may read
+        s.num_updates += 1
+        metrics = {"critic_loss": c_loss, "q_mean": q.mean()}
+        if a_loss is not None:
+            metrics["actor_loss"] = a_loss
+        if as_tensors:
+            return metrics
+        return {k: v.item() for k, v in metrics.items()}
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def state_dict(self) -> dict[str, Any]:
+        state = super().state_dict()
+        state["noise_gen"] = self.noise_gen.get_state()
+        if self.critic2 is not None:
+            state.update(critic2=self.critic2.state_dict(), target_critic2=self.target_critic2.state_dict(),
+                         critic2_opt=self.critic2_opt.state_dict())
+        return state
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if self.critic2 is not None and "critic2" not in state:
+            raise ValueError("Learner state has no second critic, but this learner has twin_critics")
+        super().load_state_dict(state)
+        if "noise_gen" in state:
+            self.noise_gen.set_state(state["noise_gen"])
+        if self.critic2 is not None:
+            self.critic2.load_state_dict(state["critic2"])
+            self.target_critic2.load_state_dict(state["target_critic2"])
+            self.critic2_opt.load_state_dict(state["critic2_opt"])

@@ -1,0 +1,303 @@
+"""The learning options: n-step returns, clipped targets, the autograd learner and its TD3 options,
+Gaussian and epsilon exploration."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from iu.agent import (AgentConfig, AutogradLearner, Batch, Exploration, Gaussian, Learner, OrnsteinUhlenbeck,
+                      ReplayBuffer, make_exploration, make_learner, resolve_learner, td_target)
+from iu.agent.losses import return_bounds
+from iu.agent.reference import ReferenceLearner
+
+OBS, ACT = 6, 2
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def _small(**kw) -> AgentConfig:
+    return AgentConfig(actor_hidden=32, critic_hidden=48, batch_size=16, replay_size=1000, **kw)
+
+
+def _batch(B, K, seed=1, steps=False):
+    g = torch.Generator().manual_seed(seed)
+    term = torch.zeros(B)
+    term[::5] = 1.0
+    n = torch.randint(1, 6, (B,), generator=g).float() if steps else None
+    return Batch(torch.randn(B, OBS, generator=g), torch.rand(B, ACT, generator=g) * 2 - 1,
+                 torch.rand(B, K, generator=g) * 3, torch.randn(B, OBS, generator=g), term, n)
+
+
+def _params(*nets):
+    return [p.detach().clone() for net in nets for p in net.parameters()]
+
+
+# ---------------------------------------------------------------- n-step replay
+
+
+def _episode_stream(buf, lengths, terminal_at_end=(), k=3, start=0):
+    """Store episodes of the given lengths; transition t has obs t, next_obs t + 0.5 and
+    rewards t * (1, 2, ..., k). Episode e ends in a terminal if e is in `terminal_at_end`,
+    else at a time limit."""
+    t = start
+    for e, n in enumerate(lengths):
+        for i in range(n):
+            end = i == n - 1
+            buf.add(np.full(OBS, t), np.zeros(ACT), t * np.arange(1, k + 1), np.full(OBS, t + 0.5),
+                    terminal=end and e in terminal_at_end, last=end)
+            t += 1
+    return t
+
+
+def _expected_n_step(t, ends, terminals, newest, n, gamma, k=3):
+    """The n-step return from transition t, written out step by step."""
+    reward, m, j = np.zeros(k), 0, t
+    while True:
+        reward += gamma ** m * j * np.arange(1, k + 1)
+        m += 1
+        if m == n or j in ends or j == newest:
+            break
+        j += 1
+    return reward, m, j + 0.5, float(j in terminals)
+
+
+@pytest.mark.parametrize("n", [1, 2, 5])
+def test_n_step_returns_stop_at_episode_ends_and_the_newest_transition(n):
+    gamma = 0.9
+    buf = ReplayBuffer(100, OBS, ACT, 3, seed=0, n_step=n, gamma=gamma)
+    lengths = [7, 3, 1, 6]  # the last episode is still going: its transition 16 is the newest
+    total = _episode_stream(buf, lengths[:3], terminal_at_end=(1,))
+    for i in range(lengths[3]):
+        buf.add(np.full(OBS, total + i), np.zeros(ACT), (total + i) * np.arange(1, 4), np.full(OBS, total + i + 0.5))
+    ends, terminals, newest = {6, 9, 10}, {9}, total + lengths[3] - 1
+    b = buf.sample(400)
+    assert (b.steps is None) == (n == 1)
+    for j in range(len(b.obs)):
+        t = int(b.obs[j, 0])
+        reward, m, next_obs, term = _expected_n_step(t, ends, terminals, newest, n, gamma)
+        np.testing.assert_allclose(b.rewards[j].numpy(), reward, rtol=1e-6)
+        assert b.next_obs[j, 0].item() == next_obs and b.terminal[j].item() == term
+        if n > 1:
+            assert b.steps[j].item() == m
+
+
+def test_n_step_returns_do_not_wrap_into_overwritten_data():
+    """A full ring: the newest transition's successor in storage is the oldest, which is not its
+    next step, so no return runs from one into the other."""
+    buf = ReplayBuffer(8, OBS, ACT, 3, seed=0, n_step=4, gamma=0.5)
+    _episode_stream(buf, [20])  # one unfinished-looking episode: transitions 0..19, the last marked last
+    buf.add(np.full(OBS, 20), np.zeros(ACT), 20 * np.arange(1, 4), np.full(OBS, 20.5))  # newest: 20
+    b = buf.sample(300)
+    for j in range(len(b.obs)):
+        t = int(b.obs[j, 0])
+        assert 13 <= t <= 20
+        last = 20 if t > 19 else min(t + 3, 19)  # 19 ended its episode; 20 is the newest
+        assert b.next_obs[j, 0].item() == last + 0.5
+
+
+def test_one_step_sampling_is_unchanged_by_the_n_step_option():
+    a, b = ReplayBuffer(50, OBS, ACT, 3, seed=4), ReplayBuffer(50, OBS, ACT, 3, seed=4, n_step=1, gamma=0.5)
+    for buf in (a, b):
+        _episode_stream(buf, [10, 10])
+    sa, sb = a.sample(32), b.sample(32)
+    assert all(torch.equal(x, y) for x, y in zip(sa[:5], sb[:5])) and sa.steps is None
+
+
+def test_a_replay_saved_without_the_last_column_is_read_with_it():
+    """Checkpoints from before the `last` column: episode ends are recovered from where the
+    next stored transition does not start at this one's next_obs."""
+    buf = ReplayBuffer(12, OBS, ACT, 3, seed=0, n_step=3, gamma=0.5)
+    _episode_stream(buf, [5, 4, 6], terminal_at_end=(1,))  # wraps: 15 transitions in 12 rows
+    state = buf.state_dict()
+    old = dict(state, data=state["data"][:, :-1])
+    # Transitions whose next_obs is the next one's obs: rewrite the stream that way.
+    data = old["data"].numpy().copy()
+    c = buf._cols
+    order = np.roll(np.arange(12), -state["pos"])  # storage rows, oldest first
+    for r, s in zip(order[:-1], order[1:]):
+        if state["data"][r, c[5]] == 0:
+            data[r, c[3]:c[4]] = data[s, c[0]:c[1]]
+    old["data"] = torch.from_numpy(data)
+    other = ReplayBuffer(12, OBS, ACT, 3, seed=0, n_step=3, gamma=0.5)
+    other.load_state_dict(old)
+    np.testing.assert_array_equal(other._data[:, c[5]], state["data"][:, c[5]].numpy())
+
+
+def test_replay_rejects_a_bad_n_step():
+    with pytest.raises(ValueError, match="n_step"):
+        ReplayBuffer(10, OBS, ACT, 3, n_step=0)
+    with pytest.raises(ValueError, match="n_step"):
+        AgentConfig(n_step=0)
+
+
+# ---------------------------------------------------------------- targets
+
+
+def test_n_step_target_discounts_the_bootstrap_by_gamma_to_the_n():
+    r = torch.tensor([[1.0, 2.0], [0.5, 0.0]])
+    q = torch.tensor([[10.0, 20.0], [30.0, 40.0]])
+    mask = torch.tensor([1.0, 0.0])
+    y = td_target(r, q, mask, 0.9, steps=torch.tensor([3.0, 2.0]))
+    torch.testing.assert_close(y, torch.tensor([[1 + 0.729 * 10, 2 + 0.729 * 20], [0.5, 0.0]]))
+    torch.testing.assert_close(td_target(r, q, mask, 0.9, steps=torch.ones(2)), td_target(r, q, mask, 0.9))
+
+
+def test_clipped_targets_stay_in_the_range_of_the_return():
+    assert return_bounds(0.0, 1.0, 0.99) == pytest.approx((0.0, 100.0))
+    assert return_bounds(-1.0, 2.0, 0.5) == pytest.approx((-2.0, 4.0))
+    y = td_target(torch.ones(3, 2), torch.tensor([[150.0, -5.0]] * 3), torch.ones(3), 0.99, clip=(0.0, 100.0))
+    assert y.max().item() == 100.0 and y.min().item() == 0.0
+
+
+# ---------------------------------------------------------------- the learners agree
+
+
+@pytest.mark.parametrize("options", [{}, {"n_step": 3, "target_clip": True}, {"critic_form": "additive"}])
+@pytest.mark.parametrize("K", [1, 5])
+def test_fast_autograd_and_reference_learners_agree(options, K):
+    """Same init, same batches: the fast path, the autograd learner and the per-head
+    reference make the same updates on every option the fast path covers."""
+    cfg = _small(tau=0.05, reward_max=2.0, **options)
+    fast = Learner(cfg, OBS, ACT, K, seed=3)
+    auto = AutogradLearner(dataclasses.replace(cfg, learner="autograd"), OBS, ACT, K, seed=3)
+    ref = ReferenceLearner(cfg, fast.state.actor, fast.state.critic)
+    assert _max_diff(_params(fast.state.actor, fast.state.critic), _params(auto.state.actor, auto.state.critic)) == 0
+    for step in range(4):
+        batch = _batch(16, K, seed=step, steps=options.get("n_step", 1) > 1)
+        m_fast, m_auto, m_ref = fast.update(batch), auto.update(batch), ref.update(batch)
+        for m in (m_auto, m_ref):
+            assert m["critic_loss"] == pytest.approx(m_fast["critic_loss"], rel=1e-5)
+            assert m["actor_loss"] == pytest.approx(m_fast["actor_loss"], rel=1e-5, abs=1e-7)
+    for other in (auto.state, ref):
+        for a, b in ((fast.state.actor, other.actor), (fast.state.critic, other.critic),
+                     (fast.state.target_actor, other.target_actor), (fast.state.target_critic, other.target_critic)):
+            assert _max_diff(_params(a), _params(b)) < 1e-5
+
+
+def _max_diff(a, b):
+    return max((x - y).abs().max().item() for x, y in zip(a, b))
+
+
+def test_target_clip_changes_the_update_only_where_targets_leave_the_range():
+    K = 2
+    big = _batch(16, K, seed=0)
+    big = big._replace(rewards=big.rewards + 200.0)  # every target above 100
+    plain, clipped = (Learner(_small(target_clip=c), OBS, ACT, K, seed=0) for c in (False, True))
+    assert plain.update(big)["critic_loss"] > clipped.update(big)["critic_loss"]
+    small = _batch(16, K, seed=1)
+    a, b = (Learner(_small(target_clip=c), OBS, ACT, K, seed=0) for c in (False, True))
+    assert a.update(small) == b.update(small)
+
+
+# ---------------------------------------------------------------- the autograd learner's own options
+
+
+TD3 = dict(learner="autograd", twin_critics=True, target_noise=0.2, target_noise_clip=0.5, actor_delay=2)
+
+
+def test_auto_learner_falls_back_to_autograd_only_for_what_the_fast_path_lacks(capsys):
+    assert resolve_learner(_small()) == "fast"
+    assert resolve_learner(_small(n_step=5, target_clip=True)) == "fast"
+    for option in ({"twin_critics": True}, {"target_noise": 0.1}, {"actor_delay": 2}):
+        cfg = _small(**option)
+        assert resolve_learner(cfg) == "autograd"
+        learner = make_learner(cfg, OBS, ACT, 2, announce=True)
+        assert isinstance(learner, AutogradLearner)
+        assert next(iter(option)) in capsys.readouterr().err
+        with pytest.raises(ValueError, match="fast"):
+            _small(learner="fast", **option)
+    assert type(make_learner(_small(learner="autograd"), OBS, ACT, 2)) is AutogradLearner
+
+
+def test_twin_critics_regress_on_the_smaller_target():
+    """With target noise off and the actor delayed, one update's critics both step towards
+    y = r + gamma min(Q'_1, Q'_2): the first critic's loss equals that of a fresh critic
+    regressing on that target."""
+    K = 3
+    learner = AutogradLearner(_small(learner="autograd", twin_critics=True), OBS, ACT, K, seed=0)
+    s = learner.state
+    batch = _batch(16, K, seed=2)
+    with torch.no_grad():
+        a2 = s.target_actor(batch.next_obs)
+        q1, q2 = s.target_critic(batch.next_obs, a2), learner.target_critic2(batch.next_obs, a2)
+        assert not torch.equal(q1, q2)  # two independently initialised critics
+        y = td_target(batch.rewards, torch.minimum(q1, q2), 1 - batch.terminal, 0.99)
+        expected = (y - s.critic(batch.obs, batch.action)).square().sum(1).mean().item()
+    assert learner.update(batch)["critic_loss"] == pytest.approx(expected, rel=1e-6)
+
+
+def test_actor_delay_updates_the_actor_and_targets_every_d_steps():
+    learner = AutogradLearner(_small(learner="autograd", actor_delay=3), OBS, ACT, 2, seed=0)
+    s = learner.state
+    seen = []
+    for step in range(6):
+        before = _params(s.actor, s.target_critic)
+        m = learner.update(_batch(16, 2, seed=step))
+        seen.append(("actor_loss" in m, _max_diff(before, _params(s.actor, s.target_critic)) > 0))
+    assert seen == [(True, True), (False, False), (False, False)] * 2
+
+
+def test_td3_learner_is_deterministic_and_resumes_exactly():
+    K = 3
+    a = AutogradLearner(_small(**TD3), OBS, ACT, K, seed=5)
+    b = AutogradLearner(_small(**TD3), OBS, ACT, K, seed=5)
+    for step in range(3):
+        assert a.update(_batch(16, K, seed=step)) == b.update(_batch(16, K, seed=step))
+    state = copy.deepcopy(a.state_dict())
+    c = AutogradLearner(_small(**TD3), OBS, ACT, K, seed=99)
+    c.load_state_dict(state)
+    for step in range(3, 6):
+        assert a.update(_batch(16, K, seed=step)) == c.update(_batch(16, K, seed=step))
+    assert _max_diff(_params(a.critic2, a.state.actor), _params(c.critic2, c.state.actor)) == 0
+    with pytest.raises(ValueError, match="second critic"):
+        c.load_state_dict(Learner(_small(), OBS, ACT, K).state_dict())
+
+
+# ---------------------------------------------------------------- exploration
+
+
+def test_ou_exploration_without_epsilon_is_the_ou_process_alone():
+    ou = OrnsteinUhlenbeck(2, rng=np.random.default_rng([3, 7]))
+    explore = make_exploration(_small(), 2, seed=3)
+    greedy = np.array([0.3, -0.2], dtype=np.float32)
+    for _ in range(50):
+        expected = np.clip(greedy + ou.sample(), -1, 1).astype(np.float32)
+        assert np.array_equal(explore(greedy), expected)
+
+
+def test_gaussian_and_epsilon_exploration():
+    explore = make_exploration(_small(exploration="gaussian", gaussian_sigma=0.1), 2, seed=0)
+    steps = np.array([explore(np.zeros(2, np.float32)) for _ in range(4000)])
+    assert abs(steps.std() - 0.1) < 0.01 and abs(np.corrcoef(steps[:-1, 0], steps[1:, 0])[0, 1]) < 0.05
+    explore = Exploration(Gaussian(2, 0.0), epsilon=0.25, rng=np.random.default_rng(1))
+    steps = np.array([explore(np.full(2, 0.5, np.float32)) for _ in range(4000)])
+    random = (steps != 0.5).any(axis=1)
+    assert abs(random.mean() - 0.25) < 0.03
+    assert steps[random].min() < -0.9 and steps[random].max() > 0.9  # uniform over [-1, 1]
+
+
+def test_exploration_state_round_trips_and_reads_an_ou_only_state():
+    a = make_exploration(_small(epsilon=0.3), 2, seed=0)
+    for _ in range(5):
+        a(np.zeros(2, np.float32))
+    b = make_exploration(_small(epsilon=0.3), 2, seed=1)
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    assert all(np.array_equal(a(np.zeros(2, np.float32)), b(np.zeros(2, np.float32))) for _ in range(20))
+    ou = OrnsteinUhlenbeck(2, rng=np.random.default_rng(4))
+    ou.sample()
+    c = make_exploration(_small(), 2, seed=0)
+    c.load_state_dict(ou.state_dict())  # a checkpoint written before Exploration existed
+    assert np.array_equal(c.noise.x, ou.x)
+
+
+@pytest.mark.parametrize("field,value", [("exploration", "levy"), ("epsilon", 1.5), ("gaussian_sigma", -1.0),
+                                         ("learner", "jax"), ("target_noise", -0.1), ("actor_delay", 0),
+                                         ("reward_min", 2.0), ("target_clip", "yes")])
+def test_bad_options_name_the_field(field, value):
+    with pytest.raises(ValueError, match=field):
+        _small(**{field: value})
