@@ -157,7 +157,8 @@ def test_clipped_targets_stay_in_the_range_of_the_return():
 # ---------------------------------------------------------------- the learners agree
 
 
-@pytest.mark.parametrize("options", [{}, {"n_step": 3, "target_clip": True}, {"critic_form": "additive"}])
+@pytest.mark.parametrize("options", [{}, {"n_step": 3, "target_clip": True}, {"critic_form": "additive"},
+                                     {"obs_norm": True}])
 @pytest.mark.parametrize("K", [1, 5])
 def test_fast_autograd_and_reference_learners_agree(options, K):
     """Same init, same batches: the fast path, the autograd learner and the per-head
@@ -167,9 +168,12 @@ def test_fast_autograd_and_reference_learners_agree(options, K):
     auto = AutogradLearner(dataclasses.replace(cfg, learner="autograd"), OBS, ACT, K, seed=3)
     ref = ReferenceLearner(cfg, fast.state.actor, fast.state.critic)
     assert _max_diff(_params(fast.state.actor, fast.state.critic), _params(auto.state.actor, auto.state.critic)) == 0
+    seen = np.random.default_rng(0).normal(3.0, 2.0, size=(50, OBS))
+    for learner in (fast, auto):
+        learner.observe(seen)
     for step in range(4):
         batch = _batch(16, K, seed=step, steps=options.get("n_step", 1) > 1)
-        m_fast, m_auto, m_ref = fast.update(batch), auto.update(batch), ref.update(batch)
+        m_fast, m_auto, m_ref = fast.update(batch), auto.update(batch), ref.update(fast.normalised(batch))
         for m in (m_auto, m_ref):
             assert m["critic_loss"] == pytest.approx(m_fast["critic_loss"], rel=1e-5)
             assert m["actor_loss"] == pytest.approx(m_fast["actor_loss"], rel=1e-5, abs=1e-7)
@@ -256,6 +260,44 @@ def test_td3_learner_is_deterministic_and_resumes_exactly():
     assert _max_diff(_params(a.critic2, a.state.actor), _params(c.critic2, c.state.actor)) == 0
     with pytest.raises(ValueError, match="second critic"):
         c.load_state_dict(Learner(_small(), OBS, ACT, K).state_dict())
+
+
+# ---------------------------------------------------------------- observation normalisation
+
+
+def test_normaliser_uses_the_running_mean_and_std_and_clips():
+    from iu.agent.normaliser import ObservationNormaliser
+
+    norm = ObservationNormaliser(3, clip=5.0)
+    x = np.array([[1.0, 1.0, 1.0]])
+    np.testing.assert_array_equal(norm(x), x)  # the identity before any observation
+    data = np.random.default_rng(1).normal([0.0, 5.0, -2.0], [1.0, 0.1, 3.0], size=(500, 3))
+    for row in data[:200]:
+        norm.observe(row)
+    norm.observe(data[200:])
+    np.testing.assert_allclose(norm.mean, data.mean(0), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(norm.std(), data.std(0), rtol=1e-10)
+    z = norm(data)
+    np.testing.assert_allclose(z.mean(0), 0.0, atol=1e-4)
+    np.testing.assert_allclose(z.std(0), 1.0, rtol=1e-3)
+    torch.testing.assert_close(norm(torch.from_numpy(data).float()), torch.from_numpy(z))
+    assert norm(np.full((1, 3), 1e6)).max() == 5.0
+
+
+def test_learner_acts_on_normalised_observations_and_keeps_the_statistics():
+    learner = make_learner(_small(obs_norm=True), OBS, ACT, 2, seed=0)
+    plain = make_learner(_small(), OBS, ACT, 2, seed=0)
+    obs = np.random.default_rng(2).normal(10.0, 3.0, size=(40, OBS)).astype(np.float32)
+    np.testing.assert_array_equal(learner.act(obs[:1], 0), plain.act(obs[:1], 0))  # no statistics yet
+    learner.observe(obs)
+    z = learner.obs_norm(obs)
+    np.testing.assert_allclose(learner.act(obs[:1], 1), plain.act(z[:1], 1), rtol=1e-5)
+    np.testing.assert_allclose(learner.act(obs, 1), plain.act(z, 1), rtol=1e-5)
+    other = make_learner(_small(obs_norm=True), OBS, ACT, 2, seed=5)
+    other.load_state_dict(copy.deepcopy(learner.state_dict()))
+    np.testing.assert_array_equal(other.act(obs, 0), learner.act(obs, 0))
+    with pytest.raises(ValueError, match="observation statistics"):
+        other.load_state_dict(plain.state_dict())
 
 
 # ---------------------------------------------------------------- exploration

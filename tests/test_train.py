@@ -56,7 +56,7 @@ def test_same_seed_gives_bit_identical_metrics(tmp_path):
 
 
 LEARNING_OPTIONS = dict(n_step=3, target_clip=True, twin_critics=True, target_noise=0.2, actor_delay=2,
-                        exploration="gaussian", epsilon=0.1)
+                        exploration="gaussian", epsilon=0.1, obs_norm=True)
 
 
 @pytest.mark.parametrize("options", [{}, LEARNING_OPTIONS], ids=["paper", "learning-options"])

@@ -76,7 +76,7 @@ class AutogradLearner(Learner):
         `actor_delay` updates, the actor step through the first critic and the soft update of
         every target."""
         s, cfg = self.state, self.config
-        obs, action, rewards, next_obs, terminal = batch[:5]
+        obs, action, rewards, next_obs, terminal = self.normalised(batch)[:5]
         critics = self._critics()
         with torch.no_grad():
             next_action = s.target_actor(next_obs)  # (B, K, A): every head's own target action

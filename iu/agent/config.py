@@ -172,6 +172,14 @@ class AgentConfig:
     """The probability, at each step, of a uniformly random action instead of the noisy one
     (either exploration)."""
 
+    obs_norm: bool = False
+    """Normalise every observation by the running mean and std of those the behaviour has
+    seen (per dimension, then clipped to +-obs_norm_clip), in acting and in updates; the
+    statistics are kept in checkpoints (HER's DDPG)."""
+
+    obs_norm_clip: float = 5.0
+    """The bound of a normalised observation."""
+
     learner: str = "auto"
     """Which learner computes the updates: "fast" (hand-written backward passes and C kernels),
     "autograd" (the same losses through plain PyTorch autograd, batched over heads: every
@@ -232,7 +240,8 @@ class AgentConfig:
         for name, allowed in (("learner", LEARNERS), ("exploration", EXPLORATIONS)):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"AgentConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        for name in ("target_clip", "twin_critics"):
+        number("obs_norm_clip", 0.0, math.inf, True, True)
+        for name in ("target_clip", "twin_critics", "obs_norm"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"AgentConfig.{name} must be true or false, got {getattr(self, name)!r}")
         if self.learner == "fast" and self.fast_path_gaps():

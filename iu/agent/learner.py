@@ -15,6 +15,7 @@ from iu.agent import kernels
 from iu.agent.config import AgentConfig, check_device, resolve_precision
 from iu.agent.losses import actor_loss, actor_loss_grad, return_bounds, td_loss, td_target
 from iu.agent.networks import Actor, Critic
+from iu.agent.normaliser import ObservationNormaliser
 from iu.agent.replay import Batch
 
 
@@ -253,6 +254,8 @@ class Learner:
         critic = Critic(obs_dim, action_dim, num_heads, config.critic_hidden, config.critic_form,
                         generator=gen).to(self.device)
         self.precision = resolve_precision(config.precision, self.num_heads, config.device)
+        # Running observation statistics (AgentConfig.obs_norm), or None: `observe` feeds them.
+        self.obs_norm = ObservationNormaliser(obs_dim, config.obs_norm_clip) if config.obs_norm else None
         # The TD targets' clipping range (AgentConfig.target_clip), or None.
         self.target_bounds = return_bounds(config.reward_min, config.reward_max, config.gamma) \
             if config.target_clip else None
@@ -306,7 +309,7 @@ class Learner:
         `.item()` when logging.
         """
         s, cfg = self.state, self.config
-        obs, action, rewards, next_obs, terminal = batch[:5]
+        obs, action, rewards, next_obs, terminal = self.normalised(batch)[:5]
         # Target Q'_i(s', mu'_i(s')) of every head at its own target action (eq. 2).
         next_q = s.target_critic.forward_train(
             next_obs, s.target_actor.forward_train(next_obs, self._target_w3_shadow)[0])[0]
@@ -331,6 +334,17 @@ class Learner:
             return metrics
         return {k: v.item() for k, v in metrics.items()}
 
+    def observe(self, obs: np.ndarray) -> None:
+        """Add an observation the behaviour met to the normalisation statistics (if any)."""
+        if self.obs_norm is not None:
+            self.obs_norm.observe(obs)
+
+    def normalised(self, batch: Batch) -> Batch:
+        """`batch` with its observations normalised (as they are when acting), or as it is."""
+        if self.obs_norm is None:
+            return batch
+        return batch._replace(obs=self.obs_norm(batch.obs), next_obs=self.obs_norm(batch.next_obs))
+
     def _actor_loss_grad(self, like: torch.Tensor) -> torch.Tensor:
         """`actor_loss_grad` for batches shaped like `like` (B, K), made once per shape, as the
         transposed view of a head-major (K, B) tensor (the critic kernel's layout: no copy)."""
@@ -343,10 +357,11 @@ class Learner:
     # ------------------------------------------------------------------ acting
 
     def _obs_array(self, obs: np.ndarray) -> np.ndarray:
+        """The observations as the networks read them (normalised, with `obs_norm`)."""
         obs = np.asarray(obs, dtype=np.float32)
         if obs.ndim != 2 or obs.shape[1] != self.obs_dim:
             raise ValueError(f"obs must have shape (N, {self.obs_dim}), got {obs.shape}")
-        return obs
+        return obs if self.obs_norm is None else self.obs_norm(obs)
 
     def _obs(self, obs: np.ndarray) -> torch.Tensor:
         return torch.from_numpy(self._obs_array(obs)).to(self.device)
@@ -426,6 +441,7 @@ class Learner:
             "actor_opt": s.actor_opt.state_dict(),
             "critic_opt": s.critic_opt.state_dict(),
             "num_updates": s.num_updates,
+            "obs_norm": None if self.obs_norm is None else self.obs_norm.state_dict(),
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -441,6 +457,10 @@ class Learner:
         self._critic_step.reset()
         self.refresh_shadows()
         s.num_updates = int(state["num_updates"])
+        if self.obs_norm is not None:
+            if state.get("obs_norm") is None:
+                raise ValueError("Learner state has no observation statistics, but this learner has obs_norm")
+            self.obs_norm.load_state_dict(state["obs_norm"])
 
     def refresh_shadows(self) -> None:
         """Set the bf16 shadows of W3 from the parameters. The updates keep them current; call

@@ -297,6 +297,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
             noise.reset()
             head = schedule.start_episode(obs, learner)
         # Act: the behaviour head's greedy action plus exploration noise (OU: temporally correlated).
+        learner.observe(obs)  # the normalisation statistics, if the agent keeps them
         action = noise(learner.act(obs[None], head)[0])
         next_obs, _, _, _, info = env.step(action)
         rewards = info["rewards"]
