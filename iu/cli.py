@@ -12,6 +12,8 @@ from pathlib import Path
 def _cmd_tasks(args: argparse.Namespace) -> int:
     from iu.tasks import suite
 
+    if args.kind == "pad" and not args.pad:
+        raise ValueError("--kind pad lists the pad tasks of a scene with a pad: add --pad")
     for task in suite(args.kind, blocks=args.blocks, pad=args.pad):
         print(task)
     return 0
@@ -40,9 +42,10 @@ def _cmd_train(args: argparse.Namespace, agent_fields, train_fields) -> int:
     if args.resume:
         config = load_run_config(args.resume)
         changed = overrides(args, train_fields)
-        allowed = {"steps"}
+        allowed = {"steps", "threads"}  # threads: how it runs, not what it learns
         if set(changed) - allowed or overrides(args, agent_fields):
-            raise ValueError("with --resume only --steps (or --full) may be given; the rest is the run's own config")
+            raise ValueError("with --resume only --steps (or --full) and --threads may be given; the rest is "
+                             "the run's own config")
         if args.full:
             from iu.experiments import presets
 
@@ -119,8 +122,16 @@ def _cmd_video(args: argparse.Namespace) -> int:
     from iu.experiments.run import load_run
     from iu.experiments.video import write_strip, write_video
 
+    for flag in ("task", "out"):
+        if getattr(args, flag) is not None and not getattr(args, flag).strip():
+            raise ValueError(f"--{flag} must not be empty")
     run = load_run(args.run)
-    task = args.task or run.task_names[run.intentional_index]
+    if args.task is None:
+        task = run.task_names[run.intentional_index]
+    else:  # the head's own name, so that every spelling of a task names one file
+        from iu.tasks import find_task
+
+        task = run.task_names[find_task(run.task_names, args.task)]
     stem = Path(args.run) / ("video-" + "".join(c if c.isalnum() else "_" for c in task).strip("_"))
     if args.strip:
         out = write_strip(run, task, args.out or stem.with_suffix(".png"), seed=args.seed)
@@ -138,6 +149,7 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str], list[str]]:
     parser = argparse.ArgumentParser(
         prog="iu",
         description="The Intentional Unintentional agent: multi-head DDPG in a MuJoCo playroom.",
+        epilog="Benchmarks: python -m bench (from the repository root; --help for its options).",
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
 
@@ -210,29 +222,41 @@ def main(argv: list[str] | None = None) -> int:
     if argv is None:  # the real command line, not a test calling main()
         _interrupt_on_signals()
     try:
-        if args.command == "tasks":
-            return _cmd_tasks(args)
-        if args.command == "train":
-            return _cmd_train(args, agent_fields, train_fields)
-        if args.command == "eval":
-            return _cmd_eval(args)
-        if args.command == "video":
-            return _cmd_video(args)
-        if args.command == "sweep":
-            from iu.experiments import sweep
-
-            return sweep.main(args)
-        if args.command == "plot":
-            from iu.experiments import plots
-
-            return plots.main(args)
+        code = _dispatch(args, agent_fields, train_fields)
+        sys.stdout.flush()  # here, so that a closed pipe is caught below, not at exit
+        return code
     except ValueError as exc:
         print(f"iu {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # the reader went away (`iu eval DIR | head -1`): not an error of ours
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except KeyboardInterrupt:
         again = "rerun the same command" if args.command == "sweep" else "continue with --resume"
         print(f"iu {args.command}: interrupted (the last checkpoints are kept; {again})", file=sys.stderr)
         return 130
+
+
+def _dispatch(args: argparse.Namespace, agent_fields, train_fields) -> int:
+    if args.command == "tasks":
+        return _cmd_tasks(args)
+    if args.command == "train":
+        return _cmd_train(args, agent_fields, train_fields)
+    if args.command == "eval":
+        return _cmd_eval(args)
+    if args.command == "video":
+        return _cmd_video(args)
+    if args.command == "sweep":
+        from iu.experiments import sweep
+
+        return sweep.main(args)
+    if args.command == "plot":
+        from iu.experiments import plots
+
+        return plots.main(args)
+    raise ValueError(f"unknown command {args.command}")
     parser.error(f"unknown command {args.command}")
     return 2
 

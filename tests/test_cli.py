@@ -30,7 +30,16 @@ def test_tasks_prints_the_suites(capsys):
 def test_the_installed_entry_point_runs():
     result = run_cli("--help")
     assert result.returncode == 0, result.stderr
-    assert "usage: iu" in result.stdout
+    assert "usage: iu" in result.stdout and "python -m bench" in result.stdout
+
+
+def test_a_reader_that_goes_away_is_no_error():
+    """`iu tasks | head -1`: the closed pipe ends the command quietly, no traceback."""
+    process = subprocess.Popen([sys.executable, "-m", "iu.cli", "tasks", "--blocks", "3", "--pad"], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE)
+    process.stdout.close()
+    assert process.wait(timeout=60) == 0
+    assert process.stderr.read() == b""
 
 
 @pytest.mark.parametrize("command", [[], ["train"], ["eval"], ["video"], ["tasks"]])
@@ -58,6 +67,12 @@ def test_train_help_lists_hyperparameters(capsys):
         (["train", "--steps", "10", "--full"], "either --full or --steps"),
         (["eval", "no/such/run"], "not a run folder"),
         (["tasks", "--blocks", "2", "--kind", "triples"], "kind"),
+        (["tasks", "--blocks", "3", "--kind", "pad"], "add --pad"),
+        (["train", "--steps", "700"], "multiple of the episode length"),
+        (["train", "--steps", "1000"], "warm-up"),
+        (["train", "--seed", "-1"], "seed must be"),
+        (["train", "--intentional", ""], "--intentional must not be empty"),
+        (["train", "--learner", "fast", "--twin-critics", "true"], "autograd"),
         pytest.param(["train", "--device", "cuda"], "--device: device 'cuda' is not available here",
                      marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
     ],
@@ -119,6 +134,10 @@ def test_resume_extends_a_run(trained_run, capsys):
     assert [r["step"] for r in rows] == [0, 200, 400, 600]
     assert main(["train", "--resume", str(trained_run), "--seed", "3"]) == 2
     assert "only --steps" in capsys.readouterr().err
+    assert main(["train", "--resume", str(trained_run), "--steps", "600"]) == 2  # already there
+    assert "already at step 600" in capsys.readouterr().err
+    # --threads is how a run executes, not what it learns: it may change on resume.
+    assert main(["train", "--resume", str(trained_run), "--steps", "800", "--threads", "2", "--quiet"]) == 0
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
@@ -153,6 +172,19 @@ def test_video_of_an_unknown_task_is_a_clear_error(trained_run, capsys):
     assert main(["video", str(trained_run), "--task", "near(fist, green)"]) == 2
     err = capsys.readouterr().err
     assert "not one of this run's 6 tasks" in err or "green" in err
+    for flag in ("--task", "--out"):
+        assert main(["video", str(trained_run), flag, " "]) == 2
+        assert f"{flag} must not be empty" in capsys.readouterr().err
+
+
+def test_every_spelling_of_a_task_names_one_video_file(trained_run, tmp_path, monkeypatch):
+    import iu.experiments.video as video
+
+    written = []
+    monkeypatch.setattr(video, "write_strip", lambda run, task, out, seed: written.append((task, out)) or out)
+    for spelling in ("near(red,blue)", "near(red, blue)", " near( red , blue ) "):
+        assert main(["video", str(trained_run), "--task", spelling, "--strip"]) == 0
+    assert len({out for _, out in written}) == 1 and written[0][0] == "near(red, blue)"
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc for the worker processes")

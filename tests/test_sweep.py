@@ -64,7 +64,7 @@ def calls(out: Path) -> list[dict]:
 
 def small(out: Path, **kw) -> SweepConfig:
     base = dict(experiment="fig3-left", seeds=2, steps=400, eval_every=200, eval_episodes=1,
-                eval_episodes_intentional=1, workers=1, out=str(out))
+                eval_episodes_intentional=1, workers=1, out=str(out), agent=AgentConfig(warmup=100))
     return SweepConfig(**{**base, **kw})
 
 
@@ -99,7 +99,7 @@ def test_a_sweep_resolves_one_precision_for_all_its_runs(tmp_path: Path, monkeyp
     chosen = "bfloat16" if native else "float32"
     assert [r.agent.precision for r in plan(small(tmp_path, seeds=1))] == [chosen] * 3
     assert [r.agent.precision for r in plan(small(tmp_path / "ddpg", seeds=1, tasks=[1]))] == ["float32"]
-    named = plan(small(tmp_path, seeds=1, agent=AgentConfig(precision="float32")))
+    named = plan(small(tmp_path, seeds=1, agent=AgentConfig(precision="float32", warmup=100)))
     assert {r.agent.precision for r in named} == {"float32"}
     other = "float32" if native else "bfloat16"
     (tmp_path / "k6-fixed-s0").mkdir()
@@ -120,7 +120,7 @@ def test_a_sweep_resolves_one_precision_for_all_its_runs(tmp_path: Path, monkeyp
     ({"eval_episodes": 0}, "eval_episodes"),
     ({"workers": 0}, "workers"),
     ({"ray": ""}, "ray"),
-    pytest.param({"agent": AgentConfig(device="cuda")}, "--device: device 'cuda' is not available here",
+    pytest.param({"agent": AgentConfig(device="cuda", warmup=100)}, "--device: device 'cuda' is not available here",
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
 ])
 def test_bad_config(tmp_path: Path, fields: dict, message: str) -> None:
@@ -297,7 +297,7 @@ def test_cli_main_exit_codes(tmp_path: Path, monkeypatch, capsys) -> None:
     monkeypatch.setattr(train_module, "train", fake_train)
     p, _ = parser()
     argv = ["sweep", "--seeds", "1", "--tasks", "1,6", "--steps", "400", "--eval-every", "200",
-            "--workers", "1", "--quiet", "--out", str(tmp_path)]
+            "--warmup", "100", "--workers", "1", "--quiet", "--out", str(tmp_path)]
     monkeypatch.setenv("FAKE_FAIL", "k6-fixed-s0")
     assert sweep_module.main(p.parse_args(argv)) == 1
     err = capsys.readouterr().err

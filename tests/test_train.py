@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -100,11 +101,49 @@ def test_resume_after_a_crash_drops_rows_past_the_checkpoint(tmp_path, monkeypat
     assert comparable(resumed) == comparable(whole)
 
 
-def test_a_finished_run_resumes_to_nothing(tmp_path):
+def test_resuming_to_a_step_already_reached_is_refused_and_changes_nothing(tmp_path):
     run = train(tiny(tmp_path / "run", steps=400), progress=False)
-    before = (run / "metrics.jsonl").read_text()
-    train(tiny(tmp_path / "run", steps=400), resume=True, progress=False)
-    assert (run / "metrics.jsonl").read_text() == before
+    before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}
+    for steps in (400, 200):
+        with pytest.raises(ValueError, match="already at step 400"):
+            train(tiny(tmp_path / "run", steps=steps), resume=True, progress=False)
+    assert {p.name: p.read_bytes() for p in run.iterdir() if p.is_file() and p.name in before} == before
+
+
+def test_tensorboard_holds_every_evaluation_after_resumes(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = tmp_path / "run"
+    train(tiny(run, steps=400), progress=False)
+    (run / ".checkpoint.pt.stale").write_bytes(b"half a checkpoint")  # a killed write's temp file
+    train(tiny(run, steps=800), resume=True, progress=False)
+    train(tiny(run, steps=1200), resume=True, progress=False)
+    events = EventAccumulator(str(run / "tb"))
+    events.Reload()
+    assert [e.step for e in events.Scalars("test/intentional_reward")] == [0, 400, 800, 1200]
+    assert not list(run.glob(".checkpoint.pt.*"))
+
+
+def test_an_out_folder_that_cannot_be_a_folder_is_a_clear_error(tmp_path):
+    (tmp_path / "file").write_text("mine")
+    for out, message in ((tmp_path / "file", "is a file"), (tmp_path / "file" / "run", "cannot make")):
+        with pytest.raises(ValueError, match=message):
+            train(tiny(out), progress=False)
+    assert (tmp_path / "file").read_text() == "mine"
+    with pytest.raises(ValueError, match="--out must not be empty"):
+        train(dataclasses.replace(tiny(tmp_path / "x"), out=""), progress=False)
+    assert not (tmp_path / "x").exists() and not Path("runs").exists()
+
+
+def test_threads_are_capped_at_the_core_count(capsys):
+    import os
+
+    from iu.experiments.train import usable_threads
+
+    cores = len(os.sched_getaffinity(0))
+    assert usable_threads(1) == 1 and capsys.readouterr().err == ""
+    assert usable_threads(1000) == cores
+    assert f"using {cores}" in capsys.readouterr().err
 
 
 def test_a_non_empty_folder_is_not_overwritten(tmp_path):
@@ -121,10 +160,16 @@ def test_a_non_empty_folder_is_not_overwritten(tmp_path):
         (dict(tasks=5), "6, 18|1, 6, 18"),
         (dict(experiment="fig9"), "unknown experiment"),
         (dict(eval_every=300), "multiple of the episode length"),
-        (dict(steps=0), "steps must be positive"),
+        (dict(steps=0), "steps must be a positive multiple"),
+        (dict(steps=700), "multiple of the episode length"),
+        (dict(steps=400, agent=AgentConfig(warmup=400)), "warm-up"),
+        (dict(seed=-1), "seed must be"),
+        (dict(seed=2 ** 40), "seed must be"),
+        (dict(intentional=" "), "--intentional must not be empty"),
+        (dict(tasks=2, task_list="near(fist, red); near(fist,red)"), "twice"),
         (dict(schedule="sometimes"), "schedule"),
         (dict(task_list="near(red, purple"), "position"),
-        pytest.param(dict(agent=AgentConfig(device="cuda")), "device 'cuda' is not available",
+        pytest.param(dict(agent=AgentConfig(device="cuda", warmup=100)), "device 'cuda' is not available",
                      marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
     ],
 )

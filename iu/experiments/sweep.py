@@ -76,7 +76,7 @@ class SweepConfig:
     """One experiment's runs: every task count x schedule x seed, with one training budget."""
 
     experiment: str = presets.DEFAULT_EXPERIMENT
-    """Preset from SPEC section 4: fig3-left, fig3-right, fig5-left, fig5-right."""
+    """The paper's experiment to run (a preset: fig3-left, fig3-right, fig5-left, fig5-right; `iu sweep --help` describes them)."""
     seeds: int = 3
     """Number of seeds per task count and schedule: seeds 0 .. seeds-1."""
     tasks: list[int] | None = None
@@ -103,7 +103,7 @@ class SweepConfig:
     out: str | None = None
     """Sweep folder; default sweeps/<experiment>."""
     agent: "AgentConfig | None" = None
-    """Agent hyperparameters of every run (default: SPEC section 3's, `AgentConfig()`)."""
+    """Agent hyperparameters of every run (default: the paper's agent, `AgentConfig()`)."""
 
     def resolved(self) -> "SweepConfig":
         """A copy with the defaults that depend on the preset or the machine filled in."""
@@ -140,9 +140,17 @@ class SweepConfig:
                 raise ValueError(f"unknown schedule {name!r}; choose from {', '.join(known)}")
         if len(set(self.schedules)) != len(self.schedules):
             raise ValueError(f"schedules lists a schedule twice: {self.schedules}")
-        if _not_int(self.steps) or self.steps < 1:
-            raise ValueError(f"steps must be a positive integer, got {self.steps!r}")
         episode = _episode_steps()
+        if _not_int(self.steps) or self.steps < 1 or self.steps % episode:
+            raise ValueError(f"steps must be a positive multiple of the episode length ({episode}), so that "
+                             f"every run's last step is checkpointed and evaluated; got {self.steps!r}")
+        if self.agent is None:
+            from iu.agent import AgentConfig
+        agent = self.agent if self.agent is not None else AgentConfig()
+        first_update = max(agent.warmup, agent.batch_size)
+        if self.steps <= first_update:
+            raise ValueError(f"steps ({self.steps}) must exceed the warm-up ({first_update} steps before the "
+                             f"first update): no run would ever update its agent")
         if _not_int(self.eval_every) or self.eval_every < 1 or self.eval_every % episode:
             raise ValueError(
                 f"eval_every must be a positive multiple of the episode length ({episode}), "
@@ -787,7 +795,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
         "--steps 100000 --workers 6",
     )
     p.add_argument("--experiment", default=presets.DEFAULT_EXPERIMENT, metavar="NAME",
-                   help=f"preset from SPEC section 4: {', '.join(presets.EXPERIMENTS)} (default {presets.DEFAULT_EXPERIMENT})")
+                   help=f"the paper's experiment, a preset: {', '.join(presets.EXPERIMENTS)} (default {presets.DEFAULT_EXPERIMENT})")
     p.add_argument("--seeds", type=int, default=3, metavar="N", help="seeds 0..N-1 of every task count (default 3)")
     p.add_argument("--tasks", metavar="K,K,...", default=None,
                    help="task counts to compare, separated by commas (default: all of the preset's)")

@@ -42,7 +42,7 @@ class TrainConfig:
     """Everything a run needs; written to the run folder as config.json, enough to rerun it."""
 
     experiment: str = presets.DEFAULT_EXPERIMENT
-    """Preset from SPEC section 4: fig3-left, fig3-right, fig5-left, fig5-right."""
+    """The paper's experiment to run (a preset: fig3-left, fig3-right, fig5-left, fig5-right; `iu sweep --help` describes them)."""
     tasks: int | None = None
     """Task count of the preset's stream (1 = DDPG); default the preset's largest."""
     task_list: str | None = None
@@ -70,7 +70,7 @@ class TrainConfig:
     scale: float | None = None
     """Arena scale override (default: the preset's)."""
     agent: AgentConfig = field(default_factory=AgentConfig)
-    """Agent hyperparameters (SPEC section 3)."""
+    """Agent hyperparameters (the paper's agent: Lillicrap et al. 2016, Appendix A)."""
 
     def validate(self, episode_steps: int) -> None:
         experiment = presets.get(self.experiment)
@@ -81,8 +81,13 @@ class TrainConfig:
             raise ValueError(
                 f"experiment {self.experiment!r} compares {experiment.task_counts} tasks, not {self.tasks}"
             )
-        if self.steps < 1:
-            raise ValueError(f"steps must be positive, got {self.steps}")
+        if self.steps < 1 or self.steps % episode_steps:
+            raise ValueError(f"steps must be a positive multiple of the episode length ({episode_steps}), "
+                             f"so that the last step is checkpointed and evaluated; got {self.steps}")
+        first_update = max(self.agent.warmup, self.agent.batch_size)
+        if self.steps <= first_update:
+            raise ValueError(f"steps ({self.steps}) must exceed the warm-up ({first_update} steps before the "
+                             f"first update): this run would never update the agent")
         if self.eval_every < 1 or self.eval_every % episode_steps:
             raise ValueError(
                 f"eval_every must be a positive multiple of the episode length ({episode_steps}), "
@@ -92,6 +97,9 @@ class TrainConfig:
             raise ValueError("eval_episodes and eval_episodes_intentional must be at least 1")
         if self.threads < 0:
             raise ValueError(f"threads must be >= 0, got {self.threads}")
+        if not 0 <= self.seed < 2 ** 32:
+            raise ValueError(f"seed must be in [0, 2^32), got {self.seed}")
+
         if self.scale is not None and self.scale <= 0:
             raise ValueError(f"scale must be positive, got {self.scale}")
         check_schedule_name(self.schedule)
@@ -99,6 +107,9 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
+        for name in ("intentional", "out", "task_list"):  # given but empty: no silent default
+            if getattr(self, name) is not None and not str(getattr(self, name)).strip():
+                raise ValueError(f"--{name.replace('_', '-')} must not be empty")
         experiment = presets.get(self.experiment)
         if self.task_list is not None:
             tasks = self.tasks if self.tasks is not None else len(self.stream())
@@ -119,6 +130,12 @@ class TrainConfig:
             names = [t.strip() for t in self.task_list.split(";") if t.strip()]
             if not names:
                 raise ValueError("--task-list names no task")
+            from iu.tasks import parse
+
+            canonical = [str(parse(n).expand()) for n in names]
+            for i, text in enumerate(canonical):
+                if text in canonical[:i]:
+                    raise ValueError(f"--task-list names {names[i]!r} twice")
             return names
         return presets.get(self.experiment).tasks(self.tasks)
 
@@ -180,6 +197,8 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     config.validate(episode_steps)
     run_dir = Path(config.out)
     ckpt_path = run_dir / CHECKPOINT_NAME
+    if run_dir.exists() and not run_dir.is_dir():
+        raise ValueError(f"run folder {run_dir} is a file, not a folder")
     if not resume and run_dir.exists() and any(p.name != LOCK_NAME for p in run_dir.iterdir()):
         raise ValueError(f"run folder {run_dir} is not empty; continue it with --resume {run_dir}")
     if resume and not ckpt_path.exists() and _read_metrics(run_dir / METRICS_NAME, config.steps):
@@ -187,7 +206,10 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     # One trainer per run folder: a second process (a sweep started twice) is refused at once
     # instead of interleaving its checkpoints and metrics with the first one's.
     created = not run_dir.exists()
-    run_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot make the run folder {run_dir}: {exc.strerror or exc}") from None
     try:
         with exclusive_lock(run_dir / LOCK_NAME, f"run folder {run_dir}"):
             return _train_locked(config, env, make_env, resume, progress)
@@ -203,10 +225,12 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
 def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bool) -> Path:
     """The body of `train`, with the run folder's lock held."""
     run_dir = Path(config.out)
+    for stale in run_dir.glob(f".{CHECKPOINT_NAME}.*"):  # a temp file of a write that was killed
+        stale.unlink()
     ckpt_path = run_dir / CHECKPOINT_NAME
     episode_steps = env.config.episode_steps
     if config.threads:
-        torch.set_num_threads(config.threads)
+        torch.set_num_threads(usable_threads(config.threads))
     num_heads = len(env.task_names)
     intentional = env.intentional_index
     obs_dim = env.observation_space.shape[0]
@@ -237,6 +261,8 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         schedule.load_state_dict(ckpt["schedule"])
         env.np_random.bit_generator.state = ckpt["env_rng"]
         step, evaluations, wall_offset = ckpt["step"], ckpt["evaluations"], ckpt["wall_s"]
+        if config.steps <= step:
+            raise ValueError(f"{run_dir} is already at step {step}; give --steps above it to train further")
         metrics_rows = _read_metrics(run_dir / METRICS_NAME, step)
     else:
         metrics_rows = []
@@ -249,7 +275,9 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
 
     from torch.utils.tensorboard import SummaryWriter
 
-    writer = SummaryWriter(str(run_dir / "tb"), purge_step=step if step else None)
+    # On resume, drop the events logged after the checkpoint (a crashed run's), keeping its own
+    # step's evaluation, which came before the checkpoint.
+    writer = SummaryWriter(str(run_dir / "tb"), purge_step=step + 1 if step else None)
     bar = _progress(progress, config.steps, step, f"{num_heads} tasks, {learner.precision}, {learner.kind}")
     last_test = metrics_rows[-1]["test_reward"][intentional] if metrics_rows else float("nan")
     episode_t = 0
@@ -334,6 +362,19 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         bar.close()
     writer.close()
     return run_dir
+
+
+def usable_threads(threads: int) -> int:
+    """`threads`, or this machine's core count with a warning where `threads` exceeds it (more
+    torch threads than cores only makes them wait on each other)."""
+    import os
+    import sys
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    if threads > cores:
+        print(f"iu: --threads {threads} is more than this machine's {cores} cores; using {cores}", file=sys.stderr)
+        return cores
+    return threads
 
 
 def _eval_seed(seed: int, evaluation: int) -> int:

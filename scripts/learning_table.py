@@ -1,0 +1,110 @@
+#!/usr/bin/env python
+"""The learning study's table (docs/learning.md): one row per variant and task count, over seeds.
+
+Run folders are named `<variant>-k<tasks>-s<seed>` (or, inside an `iu sweep` folder,
+`k<tasks>-<schedule>-s<seed>`, whose variant is the sweep folder's name); the runs of one variant
+and task count are its seeds. Per row, at a common budget (`--at`, default the largest step every run of the row
+reached): the intentional task's test reward as the mean of each run's last three evaluations
+up to the budget (mean over seeds, min-max), its fraction of the scripted pusher's level, the
+mean of every head's last evaluation, the critic's mean Q (replayed actions, every head) against
+the value of the greedy policies' measured mean reward (`mean reward / (1 - gamma)`), and the
+training rate (environment steps per second of wall time, evaluations included).
+
+    .venv/bin/python scripts/learning_table.py results/learning/*/ [--at 100000] [--out table.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+WINDOW = 3
+
+
+def load(run: Path) -> dict:
+    config = json.loads((run / "config.json").read_text())
+    rows = [json.loads(line) for line in (run / "metrics.jsonl").read_text().splitlines() if line.strip()]
+    match = re.fullmatch(r"(.+)-k(\d+)-s(\d+)", run.name)
+    swept = re.fullmatch(r"k(\d+)-([\w-]+)-s(\d+)", run.name)  # an `iu sweep` run: its sweep is the variant
+    if swept:
+        return {"variant": run.resolve().parent.name, "tasks": int(swept[1]), "seed": int(swept[3]),
+                "config": config, "rows": rows}
+    if not match:
+        raise ValueError(f"{run}: run folders are named <variant>-k<tasks>-s<seed> (or an iu sweep's k<tasks>-<schedule>-s<seed>)")
+    return {"variant": match[1], "tasks": int(match[2]), "seed": int(match[3]), "config": config, "rows": rows}
+
+
+def summarise(runs: list[dict], at: int | None) -> dict:
+    budget = min(r["rows"][-1]["step"] for r in runs) if at is None else at
+    finals, heads, q, value, rates, seeds = [], [], [], [], [], []
+    for run in runs:
+        rows = [row for row in run["rows"] if row["step"] <= budget]
+        if not rows or rows[-1]["step"] < budget:
+            continue
+        i, gamma = run["config"]["intentional_index"], run["config"]["agent"]["gamma"]
+        finals.append(np.mean([row["test_reward"][i] for row in rows[-WINDOW:]]))
+        heads.append(np.mean(rows[-1]["test_reward"]))
+        q.append(rows[-1].get("q_mean", np.nan))
+        value.append(np.mean(rows[-1]["test_reward"]) / (1 - gamma))
+        rates.append(rows[-1]["step"] / rows[-1]["wall_s"])
+        seeds.append(run["seed"])
+    return {"step": budget, "seeds": seeds, "final": np.array(finals), "heads": np.array(heads),
+            "q": np.array(q), "value": np.array(value), "rate": np.array(rates)}
+
+
+def band(x: np.ndarray, digits: int = 3) -> str:
+    if not len(x):
+        return "-"
+    if len(x) == 1:
+        return f"{x[0]:.{digits}f}"
+    return f"{x.mean():.{digits}f} ({x.min():.{digits}f}-{x.max():.{digits}f})"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", type=Path, help="run folders <variant>-k<tasks>-s<seed>")
+    p.add_argument("--at", type=int, help="the budget in environment steps (default: the largest every run reached)")
+    p.add_argument("--scripted", type=float, default=None,
+                   help="the scripted pusher's level (default: iu eval --scripted on the runs' experiment)")
+    p.add_argument("--out", type=Path, help="also write the table to this file")
+    args = p.parse_args(argv)
+    try:
+        runs = [load(r) for r in args.runs if (r / "config.json").is_file()]
+    except (OSError, ValueError) as exc:
+        print(f"learning_table: {exc}", file=sys.stderr)
+        return 2
+    if not runs:
+        print("learning_table: no run folders given", file=sys.stderr)
+        return 2
+    scripted = args.scripted
+    if scripted is None:
+        from iu.experiments.scripted import scripted_level
+
+        first = runs[0]["config"]
+        scripted = scripted_level(first["experiment"], first["task_names"][first["intentional_index"]]).reward
+    groups = defaultdict(list)
+    for run in runs:
+        groups[(run["variant"], run["tasks"])].append(run)
+    lines = [f"| variant | tasks | seeds | step | intentional, last {WINDOW} evaluations | of scripted "
+             f"({scripted:.3f}) | every head | mean Q | greedy value | steps/s |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for (variant, tasks), group in sorted(groups.items()):
+        s = summarise(group, args.at)
+        lines.append(f"| {variant} | {tasks} | {len(s['seeds'])} | {s['step']:,} | {band(s['final'])} | "
+                     f"{band(s['final'] / scripted, 2)} | {band(s['heads'])} | {band(s['q'], 1)} | "
+                     f"{band(s['value'], 1)} | {band(s['rate'], 0)} |")
+    text = "\n".join(lines) + "\n"
+    print(text, end="")
+    if args.out:
+        args.out.write_text(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
