@@ -8,7 +8,7 @@ from typing import Any
 
 import torch
 
-from iu.experiments.files import atomic_write, atomic_write_bytes
+from iu.experiments.files import atomic_write, atomic_write_bytes, read_text
 
 CHECKPOINT_NAME = "checkpoint.pt"
 
@@ -40,6 +40,6 @@ def read_json(path: str | Path) -> Any:
     if not path.is_file():
         raise ValueError(f"no file {path}")
     try:
-        return json.loads(path.read_text())
+        return json.loads(read_text(path))
     except json.JSONDecodeError as exc:
         raise ValueError(f"{path} is not valid JSON: {exc}") from None

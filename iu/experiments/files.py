@@ -17,6 +17,35 @@ CONFIG_NAME = "config.json"
 plotting code and the trainer name it once."""
 
 
+def read_text(path: Path) -> str:
+    """A file's text; a ValueError naming the file if it cannot be read or decoded."""
+    try:
+        return Path(path).read_text(encoding="utf-8")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path} is not UTF-8 text ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise ValueError(f"cannot read {path}: {exc.strerror or exc}") from None
+
+
+def check_run_config(raw: object, path: Path) -> dict:
+    """`raw`, a run's config.json, if it has the shape `iu train` writes (an object with the
+    run's task names and intentional index); else a ValueError naming the file and the field."""
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path} is not a run's config (a JSON object), got {type(raw).__name__}")
+    names = raw.get("task_names")
+    if not isinstance(names, list) or not names or not all(isinstance(n, str) and n for n in names):
+        raise ValueError(f"{path}: task_names must be a non-empty list of task strings")
+    index = raw.get("intentional_index")
+    if isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(names):
+        raise ValueError(f"{path}: intentional_index must be an index into task_names, got {index!r}")
+    for key, kind in (("experiment", str), ("tasks", int), ("seed", int), ("steps", int)):
+        if key in raw and (isinstance(raw[key], bool) or not isinstance(raw[key], kind)):
+            raise ValueError(f"{path}: {key} must be {kind.__name__}, got {raw[key]!r}")
+    if "agent" in raw and not isinstance(raw["agent"], dict):
+        raise ValueError(f"{path}: agent must be an object, got {raw['agent']!r}")
+    return raw
+
+
 def atomic_write(path: Path, write: Callable[[BinaryIO], object]) -> None:
     """Call `write(handle)` on a temp file beside `path`, fsync it, then rename it over `path`."""
     path = Path(path)

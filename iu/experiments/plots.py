@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from iu.experiments.files import CONFIG_NAME, atomic_write_bytes
+from iu.experiments.files import CONFIG_NAME, atomic_write_bytes, check_run_config, read_text
 from iu.experiments.metrics import METRICS_NAME, read_metrics_file
 
 FORMATS = ("png", "pdf")
@@ -95,14 +95,27 @@ def read_metrics_rows(run_dir: str | Path) -> list[dict]:
 def load_run_data(run_dir: str | Path) -> RunData:
     """A run folder's config.json and metrics.jsonl; ValueError if it is not a run folder."""
     run_dir = Path(run_dir)
+    if not (run_dir / CONFIG_NAME).is_file():
+        raise ValueError(f"{run_dir} is not a run folder (no {CONFIG_NAME})")
     try:
-        config = json.loads((run_dir / CONFIG_NAME).read_text())
-    except OSError:
-        raise ValueError(f"{run_dir} is not a run folder (no {CONFIG_NAME})") from None
-    except ValueError as exc:
+        config = json.loads(read_text(run_dir / CONFIG_NAME))
+    except json.JSONDecodeError as exc:
         raise ValueError(f"{run_dir / CONFIG_NAME} is not valid JSON: {exc}") from None
+    config = check_run_config(config, run_dir / CONFIG_NAME)
+    for key in ("experiment", "tasks", "seed", "steps"):
+        if key not in config:
+            raise ValueError(f"{run_dir / CONFIG_NAME} has no {key}")
     rows = read_metrics_rows(run_dir)
     k = len(config["task_names"])
+    try:
+        reward = np.array([r["test_reward"] for r in rows], dtype=float).reshape(len(rows), k)
+        success = np.array([r["test_success"] for r in rows], dtype=float).reshape(len(rows), k)
+    except (KeyError, TypeError, ValueError):
+        raise ValueError(f"{run_dir / METRICS_NAME}: a row has no test_reward and test_success for "
+                         f"the run's {k} tasks") from None
+    scale = config.get("scale")
+    if scale is not None and (isinstance(scale, bool) or not isinstance(scale, (int, float))):
+        raise ValueError(f"{run_dir / CONFIG_NAME}: scale must be a number, got {scale!r}")
     return RunData(
         path=run_dir,
         experiment=config["experiment"],
@@ -113,9 +126,9 @@ def load_run_data(run_dir: str | Path) -> RunData:
         task_names=list(config["task_names"]),
         intentional=int(config["intentional_index"]),
         step=np.array([r["step"] for r in rows], dtype=np.int64),
-        reward=np.array([r["test_reward"] for r in rows], dtype=float).reshape(len(rows), k),
-        success=np.array([r["test_success"] for r in rows], dtype=float).reshape(len(rows), k),
-        scale=config.get("scale"),
+        reward=reward,
+        success=success,
+        scale=scale,
     )
 
 

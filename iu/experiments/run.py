@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint, read_json
+from iu.experiments.files import check_run_config
 from iu.experiments.train import CONFIG_NAME, METRICS_NAME, TrainConfig, load_run_config, make_env_factory, read_metrics_file
 
 
@@ -38,7 +39,7 @@ def load_run(path: str | Path) -> LoadedRun:
 
     path = Path(path)
     config = load_run_config(path)
-    raw = read_json(path / CONFIG_NAME)
+    raw = check_run_config(read_json(path / CONFIG_NAME), path / CONFIG_NAME)
     task_names, intentional = raw["task_names"], raw["intentional_index"]
     ckpt = load_checkpoint(path / CHECKPOINT_NAME)
     make_env = make_env_factory(config)

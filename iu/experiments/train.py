@@ -30,7 +30,7 @@ from iu.experiments.checkpoint import (
     write_json,
 )
 from iu.experiments.evaluate import Evaluator
-from iu.experiments.files import CONFIG_NAME, LOCK_NAME, exclusive_lock
+from iu.experiments.files import CONFIG_NAME, LOCK_NAME, check_run_config, exclusive_lock
 from iu.experiments.metrics import METRICS_NAME, read_metrics_file
 
 PROGRESS_NAME = "progress.json"
@@ -149,8 +149,33 @@ class TrainConfig:
         unknown = set(data) - known
         if unknown:
             raise ValueError(f"unknown config fields: {', '.join(sorted(unknown))}")
-        agent = AgentConfig(**data.pop("agent", {}))
-        return cls(agent=agent, **data)
+        agent = data.pop("agent", {})
+        for target, values in ((cls, data), (AgentConfig, agent)):
+            _check_field_types(target, values)
+        return cls(agent=AgentConfig(**agent), **data)
+
+
+def _check_field_types(cls: type, values: dict[str, Any]) -> None:
+    """ValueError naming the field if a value (from a config file) is not of its field's type:
+    int, float (an int will do), str or bool, each optionally None."""
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    for name, value in values.items():
+        hint = hints.get(name)
+        if hint is None:
+            raise ValueError(f"unknown config field {name!r}")
+        args = set(typing.get_args(hint)) or {hint}
+        if value is None and type(None) in args:
+            continue
+        kinds = tuple(k for k in args if k in (int, float, str, bool))
+        if not kinds:
+            continue  # a nested config, checked by its own class
+        ok = isinstance(value, kinds) and (bool in kinds or not isinstance(value, bool))
+        if float in kinds and isinstance(value, int) and not isinstance(value, bool):
+            ok = True
+        if not ok:
+            raise ValueError(f"config field {name} must be {' or '.join(k.__name__ for k in kinds)}, got {value!r}")
 
 
 def make_env_factory(config: TrainConfig):
@@ -180,8 +205,11 @@ def load_run_config(run_dir: str | Path) -> TrainConfig:
     path = Path(run_dir) / CONFIG_NAME
     if not path.is_file():
         raise ValueError(f"{run_dir} is not a run folder (no {CONFIG_NAME})")
-    raw = read_json(path)
-    return TrainConfig.from_dict({k: v for k, v in raw.items() if k not in RUN_FACTS})
+    raw = check_run_config(read_json(path), path)
+    try:
+        return TrainConfig.from_dict({k: v for k, v in raw.items() if k not in RUN_FACTS})
+    except TypeError as exc:  # a field of the wrong kind that the dataclasses do not check
+        raise ValueError(f"{path}: {exc}") from None
 
 
 def _read_metrics(path: Path, up_to_step: int) -> list[dict]:
