@@ -10,7 +10,10 @@ mean of every head's last evaluation, the critic's mean Q (replayed actions, eve
 the value of the greedy policies' measured mean reward (`mean reward / (1 - gamma)`), and the
 training rate (environment steps per second of wall time, evaluations included).
 
-    .venv/bin/python scripts/learning_table.py results/learning/*/ [--at 100000] [--out table.md]
+    .venv/bin/python scripts/learning_table.py results/learning/*/ [--at 100000] [--out table.md] [--plot curves.png]
+
+`--plot` also draws the intentional task's test reward against steps, one curve per row (mean
+over seeds, min-max band), with the scripted pusher's level as a dashed line.
 """
 
 from __future__ import annotations
@@ -73,6 +76,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--scripted", type=float, default=None,
                    help="the scripted pusher's level (default: iu eval --scripted on the runs' experiment)")
     p.add_argument("--out", type=Path, help="also write the table to this file")
+    p.add_argument("--plot", type=Path, help="also draw the learning curves into this PNG (and a PDF beside it)")
     args = p.parse_args(argv)
     try:
         runs = [load(r) for r in args.runs if (r / "config.json").is_file()]
@@ -103,7 +107,40 @@ def main(argv: list[str] | None = None) -> int:
     print(text, end="")
     if args.out:
         args.out.write_text(text)
+    if args.plot:
+        plot(groups, scripted, args.plot, args.at)
     return 0
+
+
+def plot(groups: dict, scripted: float, path: Path, at: int | None) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.0, 4.4), dpi=150)
+    for n, ((variant, tasks), group) in enumerate(sorted(groups.items())):
+        steps = sorted(set.intersection(*({row["step"] for row in run["rows"]} for run in group)))
+        if at is not None:
+            steps = [s for s in steps if s <= at]
+        curves = np.array([[next(row["test_reward"][run["config"]["intentional_index"]]
+                                 for row in run["rows"] if row["step"] == s) for s in steps] for run in group])
+        style = "-" if tasks > 1 else ":"
+        ax.plot(steps, curves.mean(0), style, color=f"C{n}", label=f"{variant}, {tasks} tasks ({len(group)} seeds)")
+        if len(group) > 1:
+            ax.fill_between(steps, curves.min(0), curves.max(0), color=f"C{n}", alpha=0.15, linewidth=0)
+    ax.axhline(scripted, color="0.3", linestyle="--", linewidth=1.0, label=f"scripted pusher ({scripted:.2f})")
+    first = next(iter(groups.values()))[0]["config"]
+    ax.set_title(f"{first['experiment']}: {first['task_names'][first['intentional_index']]}")
+    ax.set_xlabel("environment steps")
+    ax.set_ylabel("test reward (mean per step)")
+    ax.set_ylim(bottom=0)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, frameon=False, loc="center left")
+    fig.tight_layout()
+    fig.savefig(path)
+    fig.savefig(path.with_suffix(".pdf"))
+    plt.close(fig)
 
 
 if __name__ == "__main__":
