@@ -58,3 +58,32 @@ def test_replay_rewards_without_runs(tmp_path: Path, capsys) -> None:
     assert "empty replay" in err and "no run folder with a checkpoint" in err
     with pytest.raises(SystemExit):
         _main([str(tmp_path), "--window", "0"])
+
+
+def _study_run(folder: Path, intentional: list[float], seed: int) -> Path:
+    """A run folder of the learning study: 2 tasks, the intentional one first, evaluated every 10k."""
+    folder.mkdir(parents=True)
+    (folder / "config.json").write_text(json.dumps({
+        "experiment": "fig3-left", "task_names": ["near(red, blue)", "far(red, blue)"], "intentional_index": 0,
+        "seed": seed, "agent": {"gamma": 0.99}}))
+    rows = [{"step": 10_000 * i, "wall_s": 100.0 * i + 1.0, "test_reward": [r, 0.5], "q_mean": 10.0 * i}
+            for i, r in enumerate(intentional)]
+    (folder / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    return folder
+
+
+def test_learning_table_averages_the_last_three_evaluations_over_seeds(tmp_path: Path, capsys) -> None:
+    a = _study_run(tmp_path / "mine-k2-s0", [0.0, 0.1, 0.2, 0.3, 0.4], seed=0)
+    b = _study_run(tmp_path / "mine-k2-s1", [0.0, 0.3, 0.3, 0.3, 0.9], seed=1)
+    table = runpy.run_path(str(SCRIPTS / "learning_table.py"))["main"]
+    assert table([str(a), str(b), "--scripted", "0.5", "--at", "30000", "--plot", str(tmp_path / "c.png")]) == 0
+    row = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| mine")][0]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    # at 30k: seed 0's last three 0.1, 0.2, 0.3 -> 0.2; seed 1's 0.3 -> 0.3; of the scripted 0.5: 0.4 and 0.6
+    assert cells[:6] == ["mine", "2", "2", "30,000", "0.250 (0.200-0.300)", "0.50 (0.40-0.60)"]
+    assert (tmp_path / "c.png").stat().st_size > 0
+    (tmp_path / "oddly").mkdir()
+    (tmp_path / "oddly" / "config.json").write_text("{}")
+    (tmp_path / "oddly" / "metrics.jsonl").write_text("")
+    assert table([str(tmp_path / "oddly"), "--scripted", "1"]) == 2
+    assert "<variant>-k<tasks>-s<seed>" in capsys.readouterr().err
