@@ -138,15 +138,12 @@ def test_large_actions_and_other_dtypes_take_the_torch_path():
 
 
 def test_without_a_compiler_the_torch_path_is_used(tmp_path):
-    """No C compiler: one warning, available() is False, and the critic still computes."""
+    """No C compiler: one plain line on stderr, available() is False, and the critic still computes."""
     code = (
-        "import warnings, torch\n"
+        "import torch\n"
         "from iu.agent import kernels\n"
         "from iu.agent.networks import Critic\n"
-        "with warnings.catch_warnings(record=True) as w:\n"
-        "    warnings.simplefilter('always')\n"
-        "    assert not kernels.available()\n"
-        "assert any('unavailable' in str(x.message) for x in w), w\n"
+        "assert not kernels.available() and not kernels.available()\n"
         "print(Critic(4, 2, 3, 8)(torch.randn(5, 4), torch.rand(5, 2)).shape)\n"
         "from iu.agent.config import AgentConfig\n"
         "from iu.agent.learner import Learner\n"
@@ -161,6 +158,8 @@ def test_without_a_compiler_the_torch_path_is_used(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert "torch.Size([5, 3])" in out.stdout
+    lines = out.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("iu: the fused kernels are unavailable"), out.stderr
 
 
 def test_kernel_build_is_cached(tmp_path, monkeypatch):

@@ -248,8 +248,12 @@ def test_worker_processes_isolate_failures(tmp_path: Path, monkeypatch) -> None:
 
 def test_other_configuration_in_folder_is_refused(tmp_path: Path) -> None:
     run_sweep(small(tmp_path, tasks=[1], seeds=1), progress=False, train_fn=fake_train)
-    with pytest.raises(ValueError, match=r"k1-fixed-s0 was trained with eval_every=200"):
+    with pytest.raises(ValueError, match=r"k1-fixed-s0 was trained with eval_every=200 \(asked: 400\)"):
         run_sweep(small(tmp_path, tasks=[1], seeds=1, eval_every=400), progress=False, train_fn=fake_train)
+    with pytest.raises(ValueError) as error:  # the agent: only the fields that differ
+        run_sweep(small(tmp_path, tasks=[1], seeds=1, agent=AgentConfig(warmup=100, tau=0.01)),
+                  progress=False, train_fn=fake_train)
+    assert "agent.tau=0.001 (asked: 0.01)" in str(error.value) and "gamma" not in str(error.value)
     assert len(calls(tmp_path)) == 1
 
 

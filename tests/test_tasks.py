@@ -434,3 +434,13 @@ def test_define_task_errors(restore_registries):
         define_task("1x", "near(red, blue)")
     with pytest.raises(ValueError, match="at least one term"):
         Task([])
+
+
+def test_a_long_task_string_is_not_echoed_in_full():
+    from iu.tasks import parse
+
+    text = "near(red, blue) & " * 5000 + "near(red"
+    with pytest.raises(ValueError) as error:
+        parse(text)
+    message = str(error.value)
+    assert len(message) < 300 and f"{len(text)} characters" in message and "near(red" in message

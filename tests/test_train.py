@@ -215,3 +215,15 @@ def test_a_run_folder_in_training_is_refused_to_a_second_trainer(tmp_path):
     assert [p.name for p in run.iterdir()] == [LOCK_NAME]
     train(tiny(run, steps=400), progress=False)  # free again; the lock file alone is "empty"
     assert [r["step"] for r in read_metrics(run)] == [0, 400]
+
+
+def test_run_files_follow_the_umask(tmp_path):
+    import os
+
+    old = os.umask(0o022)
+    try:
+        run = train(tiny(tmp_path / "run", steps=400), progress=False)
+    finally:
+        os.umask(old)
+    for name in ("config.json", "metrics.jsonl", "checkpoint.pt", "progress.json"):
+        assert (run / name).stat().st_mode & 0o777 == 0o644, name

@@ -25,9 +25,9 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
-import warnings
 from pathlib import Path
 
 import torch
@@ -125,8 +125,9 @@ def available() -> bool:
                 try:
                     _lib = _build()
                 except (OSError, RuntimeError, subprocess.SubprocessError) as e:
-                    warnings.warn(f"iu: the fused kernels are unavailable ({e}); "
-                                  "using the plain torch path", RuntimeWarning, stacklevel=2)
+                    # One plain line on stderr (a warnings.warn would print a stray source line).
+                    print(f"iu: the fused kernels are unavailable ({e}); using the plain torch path "
+                          f"(the same function, slower)", file=sys.stderr)
             _tried = True
     return _lib is not None
 

@@ -311,11 +311,16 @@ def _check_same_run(config: "TrainConfig") -> None:
     for key in sorted(set(planned) | set(stored)):
         if key in _FREE_FIELDS:
             continue
-        if planned.get(key) != stored.get(key):
-            raise ValueError(
-                f"run folder {config.out} was trained with {key}={stored.get(key)!r}, but this "
-                f"sweep asks for {key}={planned.get(key)!r}; use another --out or delete the folder"
-            )
+        old, new = stored.get(key), planned.get(key)
+        if old != new:
+            if isinstance(old, dict) and isinstance(new, dict):  # name the nested fields that differ
+                diff = [f"{key}.{k}={old.get(k)!r} (asked: {new.get(k)!r})"
+                        for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)]
+                what = ", ".join(diff)
+            else:
+                what = f"{key}={old!r} (asked: {new!r})"
+            raise ValueError(f"run folder {config.out} was trained with {what}; use another --out or "
+                             f"delete the folder")
 
 
 def _prepare_new(config: "TrainConfig") -> None:

@@ -413,6 +413,15 @@ def _select(arg, names, props, task, atom):
 #   task := conj ('&' conj)*;  conj := NAME | REL '(' arg ',' arg ')';  arg := PROP ('+' PROP)*
 
 
+def _shown(text: str, position: int, width: int = 60) -> str:
+    """`text` quoted for an error message; a long one cut to `width` characters around `position`."""
+    if len(text) <= width:
+        return repr(text)
+    start = max(0, min(position - width // 2, len(text) - width))
+    head, tail = ("..." if start else ""), ("..." if start + width < len(text) else "")
+    return f"{head}{text[start:start + width]!r}{tail} ({len(text)} characters)"
+
+
 class _Parser:
     def __init__(self, text: str):
         self.text = text
@@ -424,7 +433,7 @@ class _Parser:
         if position >= len(self.text):
             where += " (end of input)"
         known = f"; {known}" if known else ""
-        return TaskSyntaxError(f"{message} {where} in {self.text!r}{known}", position, self.text)
+        return TaskSyntaxError(f"{message} {where} in {_shown(self.text, position)}{known}", position, self.text)
 
     def skip(self) -> None:
         text, pos = self.text, self.pos
