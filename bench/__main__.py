@@ -13,7 +13,8 @@ comparable):
   (`precision="auto"`) resolves to on this machine for that K;
 - end-to-end training steps/s at K = 1 against Stable-Baselines3's DDPG (optional extra `bench`);
 - evaluating 43 heads x 10 episodes batched against 430 sequential episodes;
-- the environment step against the raw MuJoCo physics it contains.
+- the environment step against the raw MuJoCo physics it contains;
+- the learner's thread policies, idle and beside a competing process (`bench.threads`).
 """
 
 from __future__ import annotations
@@ -37,16 +38,12 @@ TARGETS = {
 
 
 def machine() -> dict:
-    cpu = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    from bench.threads import cpu_facts
+
+    facts = cpu_facts()
     return {
-        "cpu": cpu, "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
+        "cpu": facts["cpu"] or platform.processor(), "instructions": facts["instructions"],
+        "cores": os.cpu_count(), "torch_threads": torch.get_num_threads(),
         "torch": torch.__version__, "python": platform.python_version(),
         "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
         "date": time.strftime("%Y-%m-%d %H:%M:%S"),
@@ -90,6 +87,14 @@ def run(quick: bool, skip: set[str], device: str) -> dict:
         r = results["eval"]
         print(f"eval {r['heads']} heads x {r['episodes']}: batched ({r['threads']} threads) {r['batched_s']:.1f} s, "
               f"sequential {r['sequential_s']:.1f} s, ratio {r['ratio']:.1f}", flush=True)
+    if "threads" not in skip:
+        from bench import threads
+
+        results["threads"] = threads.measure(seconds=2.0 if quick else 4.0, rounds=1 if quick else 3)
+        for condition, rows in results["threads"]["policies"].items():
+            row = rows["iu's default: 2 threads"]
+            print(f"threads, {condition}: iu's default {row['updates_per_s']:.1f} updates/s, "
+                  f"{row['slowdown_vs_best']:.2f}x the best policy", flush=True)
     if "env" not in skip:
         results["env"] = env_speed.measure(seconds=seconds)
         r = results["env"]
@@ -103,7 +108,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="shorter measurements (noisier)")
     parser.add_argument("--out", default=str(Path(__file__).with_name("results.json")),
                         help="where to write the JSON results (default bench/results.json)")
-    parser.add_argument("--skip", default="", help="comma-separated parts to skip: sb3, eval, env")
+    parser.add_argument("--skip", default="", help="comma-separated parts to skip: sb3, eval, env, threads")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--device", default="cpu", help="device of the learner benchmark (cpu or cuda)")
     args = parser.parse_args()

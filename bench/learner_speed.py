@@ -64,7 +64,7 @@ def _batch(K: int, B: int, obs_dim: int, action_dim: int, device: str = "cpu") -
     g = torch.Generator().manual_seed(0)
     b = Batch(torch.randn(B, obs_dim, generator=g), torch.rand(B, action_dim, generator=g) * 2 - 1,
               (torch.rand(B, K, generator=g) < 0.1).float(), torch.randn(B, obs_dim, generator=g), torch.zeros(B))
-    return Batch(*(t.to(device) for t in b))
+    return b.to(device)
 
 
 def _rate(fn, seconds: float) -> float:

@@ -49,3 +49,26 @@ def test_measure_bfloat16_against_float32_smoke():
                 unfused=False, float32=True)
     torch.set_num_threads(threads)
     assert r["precision"] == "bfloat16" and r["updates_per_s"] > 0 and r["float32_updates_per_s"] > 0
+
+
+def test_importing_iu_makes_openmp_threads_wait_passively_unless_the_user_chose():
+    """The thread policy that `python -m bench.threads` measured is never the slow case: it is
+    set by `import iu` (before torch loads), and a user's own setting wins."""
+    import os
+    import subprocess
+    import sys
+
+    code = "import os, iu; print(os.environ['OMP_WAIT_POLICY'])"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True).stdout.strip() == "PASSIVE"
+    env["OMP_WAIT_POLICY"] = "ACTIVE"
+    assert subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True).stdout.strip() == "ACTIVE"
+
+
+def test_thread_benchmark_records_the_cpu():
+    from bench.threads import POLICIES, cpu_facts
+
+    facts = cpu_facts()
+    assert set(facts) == {"cpu", "cores", "instructions"} and facts["cores"] >= 1
+    assert set(facts["instructions"]) <= {"avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"}
+    assert "iu's default: 2 threads" in POLICIES

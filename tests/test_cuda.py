@@ -28,7 +28,7 @@ def _batch(B: int, K: int, seed: int, device: str = "cpu") -> Batch:
     b = Batch(torch.randn(B, OBS, generator=g), torch.rand(B, ACT, generator=g) * 2 - 1,
               torch.rand(B, K, generator=g), torch.randn(B, OBS, generator=g),
               (torch.rand(B, generator=g) < 0.1).float())
-    return Batch(*(t.to(device) for t in b))
+    return b.to(device)
 
 
 @pytest.mark.parametrize("form", ["preactivation", "additive"])
@@ -64,7 +64,7 @@ def test_each_head_learns_its_own_reward_on_cuda(precision):
         idx = torch.randint(0, 64, (32,), generator=g)
         b = Batch(obs[idx], torch.rand(32, ACT, generator=g) * 2 - 1, rewards[idx],
                   obs[idx].roll(1, 0), torch.zeros(32))
-        learner.update(Batch(*(t.to("cuda") for t in b)))
+        learner.update(b.to("cuda"))
     q = learner.q_values(obs.numpy()).mean(axis=0)
     assert q[j] > 0.8  # true value 1 / (1 - 0.5) = 2
     assert np.abs(np.delete(q, j)).max() < 0.1
