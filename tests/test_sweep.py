@@ -352,3 +352,19 @@ def test_a_second_sweep_on_the_same_folder_is_refused(tmp_path: Path) -> None:
         assert calls(tmp_path) == []
     run_sweep(small(tmp_path), progress=False, train_fn=fake_train)
     assert len(calls(tmp_path)) == len(NAMES)
+
+
+def test_a_ray_address_where_nothing_answers_is_refused_at_once(tmp_path: Path) -> None:
+    import socket
+    import time
+
+    with socket.socket() as probe:  # a loopback port that nothing listens on once closed
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    start = time.perf_counter()
+    for address in (f"127.0.0.1:{port}", f"ray://127.0.0.1:{port}"):
+        with pytest.raises(ValueError, match=f"nothing answers at 127.0.0.1:{port}"):
+            run_sweep(small(tmp_path / "sweep", ray=address), progress=False, train_fn=fake_train)
+    assert time.perf_counter() - start < 15
+    assert not (tmp_path / "sweep").exists()
+    sweep_module.check_ray_address("auto")  # left to Ray

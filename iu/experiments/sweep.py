@@ -587,6 +587,8 @@ def run_sweep(config: SweepConfig, progress: bool = True, *, train_fn: Callable 
     runs = plan(config)
     for run in runs:
         _check_same_run(run)
+    if config.ray not in (None, "local"):
+        check_ray_address(config.ray)  # before anything is written: a wrong address loses nothing
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
     # One sweep per folder: the same command started twice would train every run twice over.
@@ -698,6 +700,27 @@ def _run_processes(sweep: _Sweep, todo: list["TrainConfig"], train_fn) -> None:
         for proc in active.values():
             proc.join(timeout=10)
         results.close()
+
+
+RAY_CONNECT_TIMEOUT_S = 5.0
+
+
+def check_ray_address(address: str) -> None:
+    """ValueError at once if `address` names a host and port ("host:port", "ray://host:port")
+    where nothing accepts a connection (Ray itself would retry for a minute or more). Other
+    forms ("auto") are left to Ray."""
+    import socket
+
+    match = re.fullmatch(r"(?:ray://)?\[?([^\[\]/]+?)\]?:(\d+)", address.strip())
+    if not match:
+        return
+    host, port = match[1], int(match[2])
+    try:
+        with socket.create_connection((host, port), timeout=RAY_CONNECT_TIMEOUT_S):
+            pass
+    except OSError as exc:
+        raise ValueError(f"--ray {address}: nothing answers at {host}:{port} ({exc.strerror or exc}); "
+                         f"start the cluster's head there, or give its address") from None
 
 
 def _run_ray(sweep: _Sweep, todo: list["TrainConfig"], train_fn) -> None:
