@@ -288,3 +288,13 @@ def test_heads_table_in_summary(tmp_path: Path) -> None:
     md = (root / "plots" / "summary.md").read_text()
     # in every seed: near(red, blue), near(red, fist); in none: near(blue, fist), far(blue, fist)
     assert "| fixed | IU, 6 tasks | 200 | 3, 3 of 6 | 2 | near(blue, fist); far(blue, fist) |" in md
+
+
+def test_an_out_that_is_a_file_is_a_clear_error(sweep_dir: Path, tmp_path: Path, capsys) -> None:
+    from iu.cli import main
+
+    (tmp_path / "notes.txt").write_text("mine")
+    for out, message in ((tmp_path / "notes.txt", "is a file"), (tmp_path / "notes.txt" / "x", "cannot make")):
+        assert main(["plot", str(sweep_dir), "--out", str(out), "--no-scripted"]) == 2
+        assert message in capsys.readouterr().err
+    assert (tmp_path / "notes.txt").read_text() == "mine"

@@ -552,6 +552,16 @@ def write_summary(table: list[dict], out_dir: Path, title: str,
 # --- entry points ------------------------------------------------------------------------------
 
 
+def _make_folder(out: Path) -> None:
+    """`out` as a folder to write into; a ValueError naming it if it cannot be one."""
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ValueError(f"cannot make the folder {out}: {exc.strerror or exc}") from None
+
+
 def plot_run(run_dir: str | Path, out_dir: str | Path | None = None,
              max_step: int | None = None) -> list[Path]:
     """Figure 4 of one run (every head's test reward) into `out_dir` (default the run folder),
@@ -561,7 +571,9 @@ def plot_run(run_dir: str | Path, out_dir: str | Path | None = None,
         run = run.up_to(max_step)
     if not run.step.size:
         raise ValueError(f"{run_dir} has no evaluations yet (empty {METRICS_NAME})")
-    return plot_heads(run, Path(out_dir) if out_dir is not None else Path(run_dir))
+    out = Path(out_dir) if out_dir is not None else Path(run_dir)
+    _make_folder(out)
+    return plot_heads(run, out)
 
 
 def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None,
@@ -583,7 +595,7 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None,
     if not runs:
         raise ValueError(f"no run in {sweep_dir} has evaluations yet")
     out = Path(out_dir) if out_dir is not None else sweep_dir / "plots"
-    out.mkdir(parents=True, exist_ok=True)
+    _make_folder(out)
     written: list[Path] = []
     reference = scripted_reference(runs[0]) if scripted else None
     for schedule in _schedules(runs):
