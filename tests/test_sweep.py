@@ -368,3 +368,16 @@ def test_a_ray_address_where_nothing_answers_is_refused_at_once(tmp_path: Path) 
     assert time.perf_counter() - start < 15
     assert not (tmp_path / "sweep").exists()
     sweep_module.check_ray_address("auto")  # left to Ray
+
+
+def test_a_run_from_before_the_learning_options_is_the_same_run(tmp_path: Path) -> None:
+    """A run folder whose config.json predates the agent's newer fields (n_step, learner, ...)
+    was trained with their defaults: the sweep continues it instead of refusing it."""
+    run_sweep(small(tmp_path, tasks=[1], seeds=1, steps=400), progress=False, train_fn=fake_train)
+    path = tmp_path / "k1-fixed-s0" / "config.json"
+    config = json.loads(path.read_text())
+    for field in ("n_step", "target_clip", "twin_critics", "obs_norm", "exploration", "epsilon", "learner"):
+        config["agent"].pop(field, None)
+    path.write_text(json.dumps(config))
+    run_sweep(small(tmp_path, tasks=[1], seeds=1, steps=600), progress=False, train_fn=fake_train)
+    assert [c["run"] for c in calls(tmp_path)] == ["k1-fixed-s0", "k1-fixed-s0"]

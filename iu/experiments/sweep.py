@@ -308,6 +308,15 @@ def _check_same_run(config: "TrainConfig") -> None:
     if not isinstance(stored, dict):
         return
     planned = json.loads(json.dumps(config.to_dict()))
+    if isinstance(stored.get("agent"), dict):
+        # A run written before an agent field existed was trained with that field's default
+        # (and, before the learner field, with the fast learner).
+        import dataclasses as _dc
+
+        from iu.agent import AgentConfig
+
+        defaults = {**json.loads(json.dumps(_dc.asdict(AgentConfig()))), "learner": "fast"}
+        stored = {**stored, "agent": {**defaults, **stored["agent"]}}
     for key in sorted(set(planned) | set(stored)):
         if key in _FREE_FIELDS:
             continue
