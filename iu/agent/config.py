@@ -57,6 +57,18 @@ def device_problem(device: str) -> str | None:
     return None
 
 
+def check_training_steps(steps: int, episode_steps: int, agent: "AgentConfig") -> None:
+    """ValueError unless a run of `steps` environment steps ends on an episode boundary (so its
+    last step is checkpointed and evaluated) and reaches the first update of `agent`."""
+    if steps < 1 or steps % episode_steps:
+        raise ValueError(f"steps must be a positive multiple of the episode length ({episode_steps}), "
+                         f"so that the last step is checkpointed and evaluated; got {steps!r}")
+    first_update = max(agent.warmup, agent.batch_size)
+    if steps <= first_update:
+        raise ValueError(f"steps ({steps}) must exceed the warm-up ({first_update} steps before the "
+                         f"first update): the agent would never be updated")
+
+
 def check_device(device: str, label: str = "--device") -> None:
     """ValueError `label: <device_problem>` if `device` cannot be used here."""
     problem = device_problem(device)

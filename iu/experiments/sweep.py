@@ -141,16 +141,12 @@ class SweepConfig:
         if len(set(self.schedules)) != len(self.schedules):
             raise ValueError(f"schedules lists a schedule twice: {self.schedules}")
         episode = _episode_steps()
-        if _not_int(self.steps) or self.steps < 1 or self.steps % episode:
-            raise ValueError(f"steps must be a positive multiple of the episode length ({episode}), so that "
-                             f"every run's last step is checkpointed and evaluated; got {self.steps!r}")
-        if self.agent is None:
-            from iu.agent import AgentConfig
-        agent = self.agent if self.agent is not None else AgentConfig()
-        first_update = max(agent.warmup, agent.batch_size)
-        if self.steps <= first_update:
-            raise ValueError(f"steps ({self.steps}) must exceed the warm-up ({first_update} steps before the "
-                             f"first update): no run would ever update its agent")
+        if _not_int(self.steps):
+            raise ValueError(f"steps must be a positive integer, got {self.steps!r}")
+        from iu.agent import AgentConfig
+        from iu.agent.config import check_training_steps
+
+        check_training_steps(self.steps, episode, self.agent if self.agent is not None else AgentConfig())
         if _not_int(self.eval_every) or self.eval_every < 1 or self.eval_every % episode:
             raise ValueError(
                 f"eval_every must be a positive multiple of the episode length ({episode}), "

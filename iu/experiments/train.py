@@ -20,7 +20,7 @@ import torch
 
 from iu.agent import AgentConfig, ReplayBuffer, make_exploration, make_learner, make_schedule, resolve_learner
 from iu.agent.behaviour import check_schedule_name
-from iu.agent.config import check_device, resolve_precision
+from iu.agent.config import check_device, check_training_steps, resolve_precision
 from iu.experiments import presets
 from iu.experiments.checkpoint import (
     CHECKPOINT_NAME,
@@ -81,13 +81,7 @@ class TrainConfig:
             raise ValueError(
                 f"experiment {self.experiment!r} compares {experiment.task_counts} tasks, not {self.tasks}"
             )
-        if self.steps < 1 or self.steps % episode_steps:
-            raise ValueError(f"steps must be a positive multiple of the episode length ({episode_steps}), "
-                             f"so that the last step is checkpointed and evaluated; got {self.steps}")
-        first_update = max(self.agent.warmup, self.agent.batch_size)
-        if self.steps <= first_update:
-            raise ValueError(f"steps ({self.steps}) must exceed the warm-up ({first_update} steps before the "
-                             f"first update): this run would never update the agent")
+        check_training_steps(self.steps, episode_steps, self.agent)
         if self.eval_every < 1 or self.eval_every % episode_steps:
             raise ValueError(
                 f"eval_every must be a positive multiple of the episode length ({episode_steps}), "
