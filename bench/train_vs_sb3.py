@@ -24,7 +24,7 @@ WARMUP = 100
 
 
 def iu_steps_per_s(steps: int) -> float:
-    from iu.agent import AgentConfig
+    from iu.agent import agent_config
     from iu.experiments.run import read_metrics
     from iu.experiments.train import TrainConfig, train
 
@@ -32,7 +32,7 @@ def iu_steps_per_s(steps: int) -> float:
         config = TrainConfig(
             experiment="fig3-left", tasks=1, steps=steps, out=f"{tmp}/run",
             eval_every=200 * (steps // 200 + 1), eval_episodes=1, eval_episodes_intentional=1,
-            save_replay=False, threads=torch.get_num_threads(), agent=AgentConfig(warmup=WARMUP),
+            save_replay=False, threads=torch.get_num_threads(), agent=agent_config("paper", warmup=WARMUP),
         )
         train(config, progress=False)
         # wall_s counts the training loop only (and one test episode at the end).

@@ -15,3 +15,7 @@ __version__ = "0.1.0"
 from iu.playroom import register as _register_envs  # noqa: E402
 
 _register_envs()
+
+from iu.envs.point import register as _register_point  # noqa: E402
+
+_register_point()

@@ -20,19 +20,17 @@ def _cmd_tasks(args: argparse.Namespace) -> int:
 
 
 def _train_config(args: argparse.Namespace, agent_fields: list[str], train_fields: list[str]):
-    from iu.agent import AgentConfig
     from iu.experiments import presets
-    from iu.experiments.cliargs import overrides
+    from iu.experiments.cliargs import agent_from_args, overrides
     from iu.experiments.train import TrainConfig
 
     train_over = overrides(args, train_fields)
-    agent_over = overrides(args, agent_fields)
     if args.full:
         if "steps" in train_over:
             raise ValueError("give either --full or --steps, not both")
         train_over["steps"] = presets.get(train_over.get("experiment", presets.DEFAULT_EXPERIMENT)).full_steps
-    config = TrainConfig(**train_over)
-    return dataclasses.replace(config, agent=dataclasses.replace(AgentConfig(), **agent_over)) if agent_over else config
+    agent = agent_from_args(args, agent_fields)
+    return TrainConfig(**train_over) if agent is None else TrainConfig(**train_over, agent=agent)
 
 
 def _cmd_train(args: argparse.Namespace, agent_fields, train_fields) -> int:
@@ -43,7 +41,7 @@ def _cmd_train(args: argparse.Namespace, agent_fields, train_fields) -> int:
         config = load_run_config(args.resume)
         changed = overrides(args, train_fields)
         allowed = {"steps", "threads"}  # threads: how it runs, not what it learns
-        if set(changed) - allowed or overrides(args, agent_fields):
+        if set(changed) - allowed or overrides(args, agent_fields) or args.agent_preset is not None:
             raise ValueError("with --resume only --steps (or --full) and --threads may be given; the rest is "
                              "the run's own config")
         if args.full:
@@ -129,9 +127,7 @@ def _cmd_video(args: argparse.Namespace) -> int:
     if args.task is None:
         task = run.task_names[run.intentional_index]
     else:  # the head's own name, so that every spelling of a task names one file
-        from iu.tasks import find_task
-
-        task = run.task_names[find_task(run.task_names, args.task)]
+        task = run.task_names[run.head_index(args.task)]
     stem = Path(args.run) / ("video-" + "".join(c if c.isalnum() else "_" for c in task).strip("_"))
     if args.strip:
         out = write_strip(run, task, args.out or stem.with_suffix(".png"), seed=args.seed)
@@ -142,8 +138,7 @@ def _cmd_video(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, list[str], list[str]]:
-    from iu.agent import AgentConfig
-    from iu.experiments.cliargs import add_dataclass_flags
+    from iu.experiments.cliargs import add_agent_flags, add_dataclass_flags
     from iu.experiments.train import TrainConfig
 
     parser = argparse.ArgumentParser(
@@ -160,14 +155,15 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str], list[str]]:
 
     p = sub.add_parser(
         "train", help="train an IU agent (default: fig3-left, 18 tasks, a short run)",
-        description="Train an IU agent on one of the paper's experiments. Every hyperparameter of "
-        "the agent can be overridden by its flag.",
+        description="Train an IU agent on one of the paper's experiments. The agent is the default "
+        "one (docs/learning.md) or, with --agent paper, exactly the paper's; every hyperparameter "
+        "can be overridden by its flag.",
     )
     p.add_argument("--resume", metavar="DIR", help="continue the run in DIR from its last checkpoint")
     p.add_argument("--full", action="store_true", help="train for the preset's full budget (1M steps)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     train_fields = add_dataclass_flags(p.add_argument_group("run"), TrainConfig)
-    agent_fields = add_dataclass_flags(p.add_argument_group("agent hyperparameters"), AgentConfig)
+    agent_fields = add_agent_flags(p.add_argument_group("agent hyperparameters"))
 
     p = sub.add_parser("eval", help="test every head of a run greedily and print a table",
                        description="Test every head of a run greedily and print a table; with "

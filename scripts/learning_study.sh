@@ -2,28 +2,33 @@
 # One run of the learning study (docs/learning.md): a named agent variant on fig3-left, one seed,
 # with the study's fixed protocol (evaluated every 10k steps, 50 test episodes of the intentional
 # head, 10 of every other head, one torch thread). A run folder that exists is resumed.
-#   scripts/learning_study.sh VARIANT TASKS SEED STEPS      e.g. td3hp-n5-clip 18 0 100000
-# Runs go to sweeps/learning/<variant>-k<tasks>-s<seed>; scripts/learning_table.py tabulates them.
+#   scripts/learning_study.sh VARIANT TASKS SEED STEPS [EXPERIMENT]   e.g. td3hp-n5-clip 18 0 100000
+# Runs go to sweeps/learning/<variant>-k<tasks>-s<seed> (another experiment than fig3-left:
+# <variant>-<experiment>-k<tasks>-s<seed>); scripts/learning_table.py tabulates them.
 set -euo pipefail
 variant=${1:?usage: scripts/learning_study.sh VARIANT TASKS SEED STEPS}
-tasks=${2:?tasks}; seed=${3:?seed}; steps=${4:?steps}
+tasks=${2:?tasks}; seed=${3:?seed}; steps=${4:?steps}; experiment=${5:-fig3-left}
+# Every variant is the paper agent with the changes its name lists; td3hp-n5-clip-obsnorm has the
+# values of the default agent (iu.agent.config.AGENT_PRESETS).
 td3hp="--tau 0.005 --critic-l2 0 --actor-lr 0.001 --critic-lr 0.001"
 case "$variant" in
-  paper)                 flags="" ;;
-  td3hp)                 flags="$td3hp" ;;
-  td3hp-n5-clip)         flags="$td3hp --n-step 5 --target-clip true" ;;
-  td3hp-obsnorm)         flags="$td3hp --obs-norm true" ;;
-  td3hp-n5-clip-obsnorm) flags="$td3hp --n-step 5 --target-clip true --obs-norm true" ;;
-  td3hp-b256)            flags="$td3hp --batch-size 256" ;;
-  td3hp-td3)             flags="$td3hp --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
+  default)               flags="--agent default" ;;
+  paper)                 flags="--agent paper" ;;
+  td3hp)                 flags="--agent paper $td3hp" ;;
+  td3hp-n5-clip)         flags="--agent paper $td3hp --n-step 5 --target-clip true" ;;
+  td3hp-obsnorm)         flags="--agent paper $td3hp --obs-norm true" ;;
+  td3hp-n5-clip-obsnorm) flags="--agent paper $td3hp --n-step 5 --target-clip true --obs-norm true" ;;
+  td3hp-b256)            flags="--agent paper $td3hp --batch-size 256" ;;
+  td3hp-td3)             flags="--agent paper $td3hp --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   *) echo "learning_study.sh: unknown variant $variant" >&2; exit 2 ;;
 esac
 root="$(cd "$(dirname "$0")/.." && pwd)"
-out="sweeps/learning/$variant-k$tasks-s$seed"
+name="$variant"; [ "$experiment" = fig3-left ] || name="$variant-$experiment"
+out="sweeps/learning/$name-k$tasks-s$seed"
 export OMP_NUM_THREADS=1
 if [ -f "$out/checkpoint.pt" ]; then
   exec "$root/.venv/bin/iu" train --resume "$out" --steps "$steps" --threads 1
 fi
 # shellcheck disable=SC2086
-exec "$root/.venv/bin/iu" train --experiment fig3-left --tasks "$tasks" --seed "$seed" --steps "$steps" \
+exec "$root/.venv/bin/iu" train --experiment "$experiment" --tasks "$tasks" --seed "$seed" --steps "$steps" \
   --eval-every 10000 --eval-episodes 10 --eval-episodes-intentional 50 --threads 1 $flags --out "$out"

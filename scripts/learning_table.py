@@ -2,9 +2,9 @@
 """The learning study's table (docs/learning.md): one row per variant and task count, over seeds.
 
 Run folders are named `<variant>-k<tasks>-s<seed>` (or, inside an `iu sweep` folder,
-`k<tasks>-<schedule>-s<seed>`, whose variant is "paper" for the paper's agent, else the sweep
-folder's name); the runs of one variant
-and task count are its seeds. Per row, at a common budget (`--at`, default the largest step every run of the row
+`k<tasks>-<schedule>-s<seed>`, whose variant is its agent's preset, "paper" or "default", where
+the run used it unchanged, else the sweep folder's name); the runs of one variant and task count
+are its seeds. Per row, at a common budget (`--at`, default the largest step every run of the row
 reached): the intentional task's test reward as the mean of each run's last three evaluations
 up to the budget (mean over seeds, min-max), its fraction of the scripted pusher's level, the
 mean of every head's last evaluation, the critic's mean Q (replayed actions, every head) against
@@ -37,23 +37,24 @@ def load(run: Path) -> dict:
     match = re.fullmatch(r"(.+)-k(\d+)-s(\d+)", run.name)
     swept = re.fullmatch(r"k(\d+)-([\w-]+)-s(\d+)", run.name)  # an `iu sweep` run: its sweep is the variant
     if swept:
-        variant = "paper" if _is_paper_agent(config.get("agent", {})) else run.resolve().parent.name
+        variant = _preset_of(config.get("agent", {})) or run.resolve().parent.name
         return {"variant": variant, "tasks": int(swept[1]), "seed": int(swept[3]), "config": config, "rows": rows}
     if not match:
         raise ValueError(f"{run}: run folders are named <variant>-k<tasks>-s<seed> (or an iu sweep's k<tasks>-<schedule>-s<seed>)")
     return {"variant": match[1], "tasks": int(match[2]), "seed": int(match[3]), "config": config, "rows": rows}
 
 
-def _is_paper_agent(agent: dict) -> bool:
-    """Whether a run's agent is the paper's: every learning field at `AgentConfig`'s default
-    (how it computes, its precision, device and learner, aside)."""
+def _preset_of(agent: dict) -> str | None:
+    """The preset a run's agent is exactly (its name: "paper", "default"), or None if any learning
+    field differs from its preset's (how it computes, its precision, device and learner, aside)."""
     import dataclasses
 
-    from iu.agent import AgentConfig
+    from iu.agent.config import agent_config, stored_agent_config
 
-    defaults = dataclasses.asdict(AgentConfig())
+    stored = dataclasses.asdict(stored_agent_config(agent))
+    preset = dataclasses.asdict(agent_config(stored["preset"]))
     free = {"precision", "device", "learner"}
-    return all(agent.get(k, v) == v for k, v in defaults.items() if k not in free)
+    return stored["preset"] if all(stored[k] == v for k, v in preset.items() if k not in free) else None
 
 
 def summarise(runs: list[dict], at: int | None) -> dict:

@@ -1,13 +1,14 @@
 """iu.agent: networks (batched heads vs a per-head reference), losses (eq. 2-4), learner."""
 
 import copy
+import dataclasses
 import io
 
 import numpy as np
 import pytest
 import torch
 
-from iu.agent import AgentConfig, Batch, Learner, actor_loss, critic_loss, make_learner
+from iu.agent import AgentConfig, Batch, Learner, actor_loss, agent_config, critic_loss, make_learner
 from iu.agent import kernels
 from iu.agent.learner import AdamStepper
 from iu.agent.networks import Actor, Critic
@@ -516,12 +517,41 @@ def test_a_device_this_machine_lacks_is_a_clear_error():
         Learner(cfg, OBS, ACT, 2)
 
 
-def test_config_defaults_are_lillicrap():
-    c = AgentConfig()
+def test_paper_preset_is_lillicrap():
+    c = agent_config("paper")
     assert (c.actor_hidden, c.critic_hidden, c.critic_form) == (200, 400, "preactivation")
     assert (c.actor_lr, c.critic_lr, c.critic_l2, c.gamma, c.tau) == (1e-4, 1e-3, 1e-2, 0.99, 1e-3)
     assert (c.batch_size, c.replay_size, c.ou_theta, c.ou_sigma) == (64, 1_000_000, 0.15, 0.2)
-    assert c.precision == "auto" and c.device == "cpu" and c.updates_per_step == 1
+    assert (c.n_step, c.target_clip, c.obs_norm, c.twin_critics, c.target_noise, c.actor_delay) == \
+        (1, False, False, False, 0.0, 1)
+    assert (c.exploration, c.epsilon) == ("ou", 0.0)
+    assert c.precision == "auto" and c.device == "cpu" and c.updates_per_step == 1 and c.preset == "paper"
+
+
+def test_default_agent_is_the_paper_agent_with_the_study_s_changes():
+    """The default agent differs from the paper's in exactly the fields the learning study kept
+    (docs/learning.md), and flags given beside a preset override it."""
+    default, paper = dataclasses.asdict(AgentConfig()), dataclasses.asdict(agent_config("paper"))
+    assert default == dataclasses.asdict(agent_config("default"))
+    changed = {k: v for k, v in default.items() if paper[k] != v}
+    assert changed == dict(preset="default", actor_lr=1e-3, critic_l2=0.0, tau=5e-3, n_step=5, target_clip=True,
+                           obs_norm=True)
+    assert agent_config("paper", tau=0.01) == dataclasses.replace(agent_config("paper"), tau=0.01)
+    with pytest.raises(ValueError, match="unknown agent 'lillicrap'; choose from default, paper"):
+        agent_config("lillicrap")
+    with pytest.raises(ValueError, match="AgentConfig.preset must be one of"):
+        AgentConfig(preset="mine")
+
+
+def test_a_stored_agent_without_a_preset_is_the_paper_agent():
+    """Run files written before presets existed hold the paper agent's values, some fields not at
+    all (those added later, such as n_step): they load as the paper preset."""
+    from iu.agent.config import stored_agent_config
+
+    old = {k: v for k, v in dataclasses.asdict(agent_config("paper")).items()
+           if k not in ("preset", "n_step", "obs_norm", "target_clip", "learner")}
+    assert stored_agent_config(old) == agent_config("paper")
+    assert stored_agent_config({"preset": "default", "tau": 0.02}) == AgentConfig(tau=0.02)
 
 
 def test_auto_precision_is_bfloat16_only_where_it_was_measured_faster(monkeypatch):

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from iu.agent import (AgentConfig, AutogradLearner, Batch, Exploration, Gaussian, Learner, OrnsteinUhlenbeck,
+from iu.agent import (AgentConfig, AutogradLearner, agent_config, Batch, Exploration, Gaussian, Learner, OrnsteinUhlenbeck,
                       ReplayBuffer, make_exploration, make_learner, resolve_learner, td_target)
 from iu.agent.losses import return_bounds
 from iu.agent.reference import ReferenceLearner
@@ -21,7 +21,8 @@ pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def _small(**kw) -> AgentConfig:
-    return AgentConfig(actor_hidden=32, critic_hidden=48, batch_size=16, replay_size=1000, **kw)
+    """A small paper agent: each option below is switched on alone from the paper's baseline."""
+    return agent_config("paper", actor_hidden=32, critic_hidden=48, batch_size=16, replay_size=1000, **kw)
 
 
 def _batch(B, K, seed=1, steps=False):

@@ -54,7 +54,8 @@ def test_train_help_lists_hyperparameters(capsys):
     with pytest.raises(SystemExit):
         main(["train", "--help"])
     out = capsys.readouterr().out
-    for flag in ("--experiment", "--tasks", "--seed", "--steps", "--out", "--resume", "--critic-l2", "--tau"):
+    for flag in ("--experiment", "--tasks", "--seed", "--steps", "--out", "--resume", "--agent", "--critic-l2",
+                 "--tau"):
         assert flag in out
 
 
@@ -128,11 +129,31 @@ def test_eval_json(trained_run, capsys):
     assert sum(h["intentional"] for h in data["heads"]) == 1
 
 
+def test_the_run_records_its_agent_and_agent_paper_is_the_paper_s(trained_run, tmp_path, capsys):
+    """Both presets' values land in config.json, as does a flag given beside a preset."""
+    import dataclasses
+
+    from iu.agent import agent_config
+
+    default = json.loads((trained_run / "config.json").read_text())["agent"]
+    assert default["preset"] == "default" and (default["n_step"], default["obs_norm"], default["tau"]) == (5, True, 5e-3)
+    out = tmp_path / "paper"
+    assert main(["train", "--agent", "paper", "--tau", "0.002", "--tasks", "1", "--steps", "400",
+                 "--eval-every", "400", "--eval-episodes", "1", "--eval-episodes-intentional", "1",
+                 "--warmup", "100", "--replay-size", "1000", "--out", str(out), "--quiet", "--threads", "1"]) == 0
+    paper = json.loads((out / "config.json").read_text())["agent"]
+    expected = dataclasses.asdict(agent_config("paper", tau=0.002, warmup=100, replay_size=1000))
+    assert {k: v for k, v in paper.items() if k not in ("precision", "learner")} == \
+        {k: v for k, v in expected.items() if k not in ("precision", "learner")}
+
+
 def test_resume_extends_a_run(trained_run, capsys):
     assert main(["train", "--resume", str(trained_run), "--steps", "600", "--quiet"]) == 0
     rows = [json.loads(l) for l in (trained_run / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [0, 200, 400, 600]
     assert main(["train", "--resume", str(trained_run), "--seed", "3"]) == 2
+    assert "only --steps" in capsys.readouterr().err
+    assert main(["train", "--resume", str(trained_run), "--steps", "800", "--agent", "paper"]) == 2
     assert "only --steps" in capsys.readouterr().err
     assert main(["train", "--resume", str(trained_run), "--steps", "600"]) == 2  # already there
     assert "already at step 600" in capsys.readouterr().err

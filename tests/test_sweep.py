@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from iu.agent import AgentConfig
+from iu.agent import AgentConfig, agent_config
 from iu.experiments import sweep as sweep_module
 from iu.experiments.sweep import SweepConfig, SweepFailed, plan, run_sweep
 
@@ -253,8 +253,28 @@ def test_other_configuration_in_folder_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError) as error:  # the agent: only the fields that differ
         run_sweep(small(tmp_path, tasks=[1], seeds=1, agent=AgentConfig(warmup=100, tau=0.01)),
                   progress=False, train_fn=fake_train)
-    assert "agent.tau=0.001 (asked: 0.01)" in str(error.value) and "gamma" not in str(error.value)
+    assert "agent.tau=0.005 (asked: 0.01)" in str(error.value) and "gamma" not in str(error.value)
+    with pytest.raises(ValueError, match=r"agent.n_step=5 \(asked: 1\).*\(--agent default continues it\)"):
+        run_sweep(small(tmp_path, tasks=[1], seeds=1, agent=agent_config("paper", warmup=100)),
+                  progress=False, train_fn=fake_train)
     assert len(calls(tmp_path)) == 1
+
+
+def test_a_run_written_before_agent_presets_continues_as_the_paper_agent(tmp_path: Path) -> None:
+    """Its config.json has no preset and lacks the fields added since: the paper agent's sweep
+    command continues it, the default agent's is refused with the flag that continues it."""
+    run_sweep(small(tmp_path, tasks=[1], seeds=1, agent=agent_config("paper", warmup=100)), progress=False,
+              train_fn=fake_train)
+    path = tmp_path / "k1-fixed-s0" / "config.json"
+    stored = json.loads(path.read_text())
+    for name in ("preset", "n_step", "target_clip", "obs_norm", "learner"):
+        del stored["agent"][name]
+    path.write_text(json.dumps(stored))
+    with pytest.raises(ValueError, match=r"\(--agent paper continues it\)"):
+        run_sweep(small(tmp_path, tasks=[1], seeds=1, steps=800), progress=False, train_fn=fake_train)
+    run_sweep(small(tmp_path, tasks=[1], seeds=1, steps=800, agent=agent_config("paper", warmup=100)),
+              progress=False, train_fn=fake_train)
+    assert len(calls(tmp_path)) == 2
 
 
 def parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:

@@ -60,7 +60,7 @@ LEARNING_OPTIONS = dict(n_step=3, target_clip=True, twin_critics=True, target_no
                         exploration="gaussian", epsilon=0.1, obs_norm=True)
 
 
-@pytest.mark.parametrize("options", [{}, LEARNING_OPTIONS], ids=["paper", "learning-options"])
+@pytest.mark.parametrize("options", [{}, LEARNING_OPTIONS], ids=["default-agent", "learning-options"])
 def test_resume_equals_an_uninterrupted_run(tmp_path, options):
     """Also with every learning option on (the autograd learner, its second critic and noise
     generator, n-step sampling, the exploration's generators all come back from the checkpoint)."""

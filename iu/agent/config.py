@@ -1,4 +1,5 @@
-"""Agent hyperparameters (SPEC section 3: Lillicrap et al. 2016, Appendix A)."""
+"""Agent hyperparameters: the default agent, and the paper's (SPEC section 3: Lillicrap et al. 2016,
+Appendix A) one preset away (`agent_config("paper")`, `--agent paper`)."""
 
 from __future__ import annotations
 
@@ -78,7 +79,14 @@ def check_device(device: str, label: str = "--device") -> None:
 
 @dataclasses.dataclass(frozen=True)
 class AgentConfig:
-    """Everything the learner needs besides the problem's sizes. Invalid values raise ValueError."""
+    """Everything the learner needs besides the problem's sizes. Invalid values raise ValueError.
+    The field defaults are the default agent (docs/learning.md); `agent_config(name)` builds a
+    named preset, such as the paper's."""
+
+    preset: str = "default"
+    """The named agent these values start from (AGENT_PRESETS): "default", the agent that
+    learns the hard tasks (docs/learning.md), or "paper", the SPEC's / Lillicrap's agent; flags
+    given beside it override its values, and config.json records both."""
 
     actor_hidden: int = 200
     """Actor width: two shared tanh layers, then per head one tanh layer of this width and a
@@ -95,20 +103,20 @@ class AgentConfig:
     `Q_i = v_i . (tanh(W2 h1(s) + b2) + tanh(U_i a_i + c_i)) + d_i`, additively separable,
     so dQ_i/da is the same in every state."""
 
-    actor_lr: float = 1e-4
+    actor_lr: float = 1e-3
     """Adam learning rate of the actor."""
 
     critic_lr: float = 1e-3
     """Adam learning rate of the critic."""
 
-    critic_l2: float = 1e-2
+    critic_l2: float = 0.0
     """L2 weight decay on the critic's weight matrices (not biases), i.e. `critic_l2/2 ||W||^2`
-    added to the loss (Adam's coupled `weight_decay`), as Lillicrap."""
+    added to the loss (Adam's coupled `weight_decay`); the paper agent's is Lillicrap's 1e-2."""
 
     gamma: float = 0.99
     """Discount factor."""
 
-    tau: float = 1e-3
+    tau: float = 5e-3
     """Soft target update rate: `target <- (1 - tau) target + tau online` after every update."""
 
     batch_size: int = 64
@@ -141,13 +149,13 @@ class AgentConfig:
     input and weight gradients, online and target actor) on bf16 copies of their inputs;
     parameters, optimiser state, the critic and the losses stay float32 (docs/performance.md)."""
 
-    n_step: int = 1
+    n_step: int = 5
     """n-step returns for every head (D4PG): each TD target sums up to n discounted rewards of
     consecutive stored transitions and bootstraps from the state n steps on, never across an
-    episode's end (a time limit bootstraps there, a terminal does not). 1: the paper's one-step
-    target."""
+    episode's end (a time limit bootstraps there, a terminal does not). 1 is the paper agent's
+    one-step target."""
 
-    target_clip: bool = False
+    target_clip: bool = True
     """Clip every TD target to the range of a discounted return, `[reward_min, reward_max] /
     (1 - gamma)` (HER's DDPG); it bounds the critics' overestimation."""
 
@@ -184,7 +192,7 @@ class AgentConfig:
     """The probability, at each step, of a uniformly random action instead of the noisy one
     (either exploration)."""
 
-    obs_norm: bool = False
+    obs_norm: bool = True
     """Normalise every observation by the running mean and std of those the behaviour has
     seen (per dimension, then clipped to +-obs_norm_clip), in acting and in updates; the
     statistics are kept in checkpoints (HER's DDPG)."""
@@ -249,7 +257,7 @@ class AgentConfig:
         if self.reward_min > self.reward_max:
             raise ValueError(f"AgentConfig.reward_min ({self.reward_min}) must not exceed "
                              f"reward_max ({self.reward_max})")
-        for name, allowed in (("learner", LEARNERS), ("exploration", EXPLORATIONS)):
+        for name, allowed in (("learner", LEARNERS), ("exploration", EXPLORATIONS), ("preset", tuple(AGENT_PRESETS))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"AgentConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         number("obs_norm_clip", 0.0, math.inf, True, True)
@@ -273,3 +281,30 @@ class AgentConfig:
             torch.device(self.device)
         except (RuntimeError, TypeError) as e:
             raise ValueError(f"AgentConfig.device: {e}") from None
+
+
+AGENT_PRESETS: dict[str, dict] = {
+    "default": {},
+    "paper": dict(actor_lr=1e-4, critic_lr=1e-3, critic_l2=1e-2, tau=1e-3, n_step=1, target_clip=False,
+                  obs_norm=False),
+}
+"""Named agents, as the fields that differ from AgentConfig's defaults. "default": the field
+defaults, the winner of the learning study (docs/learning.md: TD3's retuned DDPG settings, 5-step
+returns, targets clipped to the return's range, normalised observations). "paper": exactly the
+SPEC's agent (Lillicrap et al. 2016, Appendix A), which every run written before presets existed
+used."""
+
+
+def agent_config(preset: str = "default", **overrides) -> AgentConfig:
+    """The agent named `preset` (AGENT_PRESETS), with `overrides` (field values) on top."""
+    if preset not in AGENT_PRESETS:
+        raise ValueError(f"unknown agent {preset!r}; choose from {', '.join(AGENT_PRESETS)}")
+    return AgentConfig(**{**AGENT_PRESETS[preset], **overrides, "preset": preset})
+
+
+def stored_agent_config(values: dict) -> AgentConfig:
+    """The AgentConfig of a run's or a sweep's stored agent fields. Fields a file lacks take the
+    values of its preset; a file without a preset was written before presets existed, by the
+    paper agent (the defaults then), so it is the paper preset."""
+    values = dict(values)
+    return agent_config(values.pop("preset", "paper"), **values)

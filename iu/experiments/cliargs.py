@@ -90,3 +90,28 @@ def add_dataclass_flags(
 def overrides(args: argparse.Namespace, names: list[str]) -> dict[str, Any]:
     """The fields among `names` that the user set on the command line."""
     return {n: getattr(args, n) for n in names if getattr(args, n, None) is not None}
+
+
+def add_agent_flags(parser: argparse.ArgumentParser | argparse._ArgumentGroup, *,
+                    skip: tuple[str, ...] = ()) -> list[str]:
+    """`--agent NAME` (a preset of iu.agent.config.AGENT_PRESETS) and one flag per AgentConfig
+    field; returns the field names added. `agent_from_args` reads them back."""
+    from iu.agent.config import AGENT_PRESETS, AgentConfig
+
+    parser.add_argument("--agent", dest="agent_preset", choices=list(AGENT_PRESETS), default=None,
+                        help="the named agent that the flags below start from: default (the agent that "
+                        "learns the hard tasks, docs/learning.md) or paper (exactly the SPEC's agent, "
+                        "Lillicrap et al. 2016); the defaults shown are the default agent's")
+    return add_dataclass_flags(parser, AgentConfig, skip=("preset", *skip))
+
+
+def agent_from_args(args: argparse.Namespace, names: list[str]):
+    """The AgentConfig that `--agent` and the agent flags among `names` ask for, or None if none
+    of them was given."""
+    from iu.agent.config import agent_config
+
+    given = overrides(args, names)
+    preset = getattr(args, "agent_preset", None)
+    if preset is None and not given:
+        return None
+    return agent_config(preset or "default", **given)

@@ -36,8 +36,8 @@ class EvalResult:
 class Evaluator:
     """Holds a pool of environments and runs every head's test episodes in one batch.
 
-    `make_env()` builds one unwrapped `PlayroomEnv` with the run's task list. The pool is built
-    once and reused across evaluations. `threads`: how many threads step the environments
+    `make_env()` builds one environment of the run: an unwrapped `PlayroomEnv` with the run's task
+    list, or a `VectorRewardEnv`. The pool is built once and reused across evaluations. `threads`: how many threads step the environments
     (each steps its own share; the result does not depend on the count).
     """
 
@@ -62,24 +62,32 @@ class Evaluator:
         self.heads = heads
         self.num_heads = num_heads
         self.envs = [make_env() for _ in range(len(self.slot_heads))]
-        self.episode_steps = self.envs[0].config.episode_steps
+        self.episode_steps = self.envs[0].episode_steps
         self.task_names = list(self.envs[0].task_names)
         self.threads = min(threads, len(self.envs))
         self._shares = [range(len(self.envs))[t::self.threads] for t in range(self.threads)]
         self._pool = ThreadPoolExecutor(self.threads) if self.threads > 1 else None
 
     def run(self, act: Callable[[np.ndarray, np.ndarray], np.ndarray], seed: int) -> EvalResult:
-        """Run one greedy episode in every slot; `act(obs[N], heads[N]) -> actions[N]`."""
+        """Run one greedy episode in every slot; `act(obs[N], heads[N]) -> actions[N]`. An episode
+        that terminates before the time limit scores 0 for its remaining steps; success is the
+        env's `info["is_success"]` at the episode's end where it reports one, else a rewarded
+        last step."""
         seeds = np.random.SeedSequence(seed).generate_state(len(self.envs))
         obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(self.envs, seeds)])
         total = np.zeros(len(self.envs))
-        last = np.zeros(len(self.envs))
+        success = np.zeros(len(self.envs))
+        running = np.ones(len(self.envs), dtype=bool)
         envs, slot_heads = self.envs, self.slot_heads
 
         def step_share(share: range) -> None:  # each thread writes its own rows only
             for i in share:
-                obs[i], _, _, _, info = envs[i].step(actions[i])
-                last[i] = info["rewards"][slot_heads[i]]
+                if running[i]:
+                    obs[i], _, terminated, truncated, info = envs[i].step(actions[i])
+                    reward = info["rewards"][slot_heads[i]]
+                    total[i] += reward
+                    success[i] = float(info["is_success"]) > 0 if "is_success" in info else reward > 0
+                    running[i] = not (terminated or truncated)
 
         for _ in range(self.episode_steps):
             actions = act(obs, slot_heads)
@@ -88,14 +96,15 @@ class Evaluator:
             else:
                 for future in [self._pool.submit(step_share, share) for share in self._shares]:
                     future.result()  # re-raises an environment's error here
-            total += last
+            if not running.any():
+                break
         per_step = total / self.episode_steps
         reward = np.full(self.num_heads, np.nan)
-        success = np.full(self.num_heads, np.nan)
+        rate = np.full(self.num_heads, np.nan)
         episodes = np.zeros(self.num_heads, dtype=np.int64)
         for h in self.heads:
             mask = self.slot_heads == h
             reward[h] = per_step[mask].mean()
-            success[h] = (last[mask] > 0).mean()
+            rate[h] = success[mask].mean()
             episodes[h] = mask.sum()
-        return EvalResult(self.task_names, reward, success, episodes)
+        return EvalResult(self.task_names, reward, rate, episodes)

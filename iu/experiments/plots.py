@@ -60,7 +60,7 @@ class RunData:
     """One run folder's config and its evaluations (E rows, K heads)."""
 
     path: Path
-    experiment: str
+    experiment: str  # the preset, or for an --env run the Gymnasium id
     tasks: int
     seed: int
     schedule: str
@@ -71,6 +71,7 @@ class RunData:
     reward: np.ndarray  # (E, K)
     success: np.ndarray  # (E, K)
     scale: float | None = None  # the arena scale the run trained in (None: the preset's)
+    env: bool = False  # an --env run (not the playroom: no scripted reference)
 
     @property
     def name(self) -> str:
@@ -118,7 +119,7 @@ def load_run_data(run_dir: str | Path) -> RunData:
         raise ValueError(f"{run_dir / CONFIG_NAME}: scale must be a number, got {scale!r}")
     return RunData(
         path=run_dir,
-        experiment=config["experiment"],
+        experiment=config.get("env") or config["experiment"],
         tasks=int(config["tasks"]),
         seed=int(config["seed"]),
         schedule=config.get("schedule", "fixed"),
@@ -129,6 +130,7 @@ def load_run_data(run_dir: str | Path) -> RunData:
         reward=reward,
         success=success,
         scale=scale,
+        env=config.get("env") is not None,
     )
 
 
@@ -290,7 +292,9 @@ def _finish_axes(ax, any_partial: bool, fig) -> None:
 
 def scripted_reference(run: RunData):
     """The scripted pusher's level (`iu.experiments.scripted`) on a run's intentional task in
-    its scene, or None where the pusher does not solve that task."""
+    its scene, or None where the pusher does not solve that task (or the run is not the playroom's)."""
+    if run.env:
+        return None
     return _scripted_reference(run.experiment, run.intentional_task, run.scale)
 
 

@@ -26,7 +26,14 @@ class LoadedRun:
     make_env: object
 
     def head_index(self, task: str) -> int:
-        """The head whose task is `task` (any spelling that parses to the same task)."""
+        """The head whose task is `task` (any spelling that parses to the same task); for an --env
+        run, the head of that name or index."""
+        if self.config.env is not None:
+            if task in self.task_names:
+                return self.task_names.index(task)
+            if task.strip().isdigit() and int(task) < len(self.task_names):
+                return int(task)
+            raise ValueError(f"{task!r} is not a head of this run: {', '.join(self.task_names)}")
         from iu.tasks import find_task
 
         return find_task(self.task_names, task)

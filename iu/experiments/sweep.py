@@ -103,7 +103,7 @@ class SweepConfig:
     out: str | None = None
     """Sweep folder; default sweeps/<experiment>."""
     agent: "AgentConfig | None" = None
-    """Agent hyperparameters of every run (default: the paper's agent, `AgentConfig()`)."""
+    """Agent hyperparameters of every run (default: the default agent, `AgentConfig()`)."""
 
     def resolved(self) -> "SweepConfig":
         """A copy with the defaults that depend on the preset or the machine filled in."""
@@ -305,14 +305,18 @@ def _check_same_run(config: "TrainConfig") -> None:
         return
     planned = json.loads(json.dumps(config.to_dict()))
     if isinstance(stored.get("agent"), dict):
-        # A run written before an agent field existed was trained with that field's default
-        # (and, before the learner field, with the fast learner).
+        # A run written before an agent field existed was trained with that field's value in its
+        # preset (before presets, the paper agent's), and before the learner field, with the fast
+        # learner.
         import dataclasses as _dc
 
-        from iu.agent import AgentConfig
+        from iu.agent.config import stored_agent_config
 
-        defaults = {**json.loads(json.dumps(_dc.asdict(AgentConfig()))), "learner": "fast"}
-        stored = {**stored, "agent": {**defaults, **stored["agent"]}}
+        try:
+            filled = _dc.asdict(stored_agent_config({"learner": "fast", **stored["agent"]}))
+        except (TypeError, ValueError):
+            filled = stored["agent"]  # unreadable: compared as it is, and so reported as different
+        stored = {**stored, "agent": json.loads(json.dumps(filled))}
     for key in sorted(set(planned) | set(stored)):
         if key in _FREE_FIELDS:
             continue
@@ -324,7 +328,10 @@ def _check_same_run(config: "TrainConfig") -> None:
                 what = ", ".join(diff)
             else:
                 what = f"{key}={old!r} (asked: {new!r})"
-            raise ValueError(f"run folder {config.out} was trained with {what}; use another --out or "
+            hint = ""
+            if key == "agent" and isinstance(old, dict) and old.get("preset") != new.get("preset"):
+                hint = f" (--agent {old.get('preset')} continues it)"
+            raise ValueError(f"run folder {config.out} was trained with {what}{hint}; use another --out or "
                              f"delete the folder")
 
 
@@ -812,8 +819,7 @@ def _str_list(text: str, flag: str) -> list[str]:
 
 def add_parser(subparsers) -> argparse.ArgumentParser:
     """Add `iu sweep` to the `iu` command line's subparsers; returns its parser."""
-    from iu.agent import AgentConfig
-    from iu.experiments.cliargs import add_dataclass_flags
+    from iu.experiments.cliargs import add_agent_flags
 
     experiments = ", ".join(f"{e.name} ({'/'.join(map(str, e.task_counts))} tasks)"
                             for e in presets.EXPERIMENTS.values())
@@ -858,25 +864,20 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress display")
     own = {a.dest for a in p._actions}
     group = p.add_argument_group("agent hyperparameters (the same for every run)")
-    agent_fields = add_dataclass_flags(group, AgentConfig, skip=tuple(own))
+    agent_fields = add_agent_flags(group, skip=tuple(own))
     p.set_defaults(sweep_agent_fields=agent_fields)
     return p
 
 
 def config_from_args(args: argparse.Namespace) -> SweepConfig:
     """The SweepConfig that parsed `iu sweep` arguments ask for; ValueError if they are bad."""
-    from iu.experiments.cliargs import overrides
+    from iu.experiments.cliargs import agent_from_args
 
     experiment = presets.get(args.experiment)
     if args.full and args.steps is not None:
         raise ValueError("give either --full or --steps, not both")
     steps = experiment.full_steps if args.full else (args.steps if args.steps is not None else 20_000)
-    agent = None
-    agent_over = overrides(args, getattr(args, "sweep_agent_fields", []))
-    if agent_over:
-        from iu.agent import AgentConfig
-
-        agent = AgentConfig(**agent_over)
+    agent = agent_from_args(args, getattr(args, "sweep_agent_fields", []))
     config = SweepConfig(
         experiment=args.experiment,
         seeds=args.seeds,

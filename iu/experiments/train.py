@@ -20,7 +20,7 @@ import torch
 
 from iu.agent import AgentConfig, ReplayBuffer, make_exploration, make_learner, make_schedule, resolve_learner
 from iu.agent.behaviour import check_schedule_name
-from iu.agent.config import check_device, check_training_steps, resolve_precision
+from iu.agent.config import check_device, check_training_steps, resolve_precision, stored_agent_config
 from iu.experiments import presets
 from iu.experiments.checkpoint import (
     CHECKPOINT_NAME,
@@ -69,20 +69,38 @@ class TrainConfig:
     """Torch CPU threads (0 leaves torch's default)."""
     scale: float | None = None
     """Arena scale override (default: the preset's)."""
+    env: str | None = None
+    """A registered Gymnasium id to train on instead of the playroom: a continuous (Box) action space, its reward vector from info["rewards"], a vector reward (MO-Gymnasium) or --rewards; --experiment, --tasks, --task-list and --scale then do not apply (docs/api.md)."""
+    env_kwargs: str | None = None
+    """Keyword arguments of gymnasium.make for --env, as a JSON object."""
+    rewards: str | None = None
+    """For --env: module:function that computes the reward vector, (obs, action, next_obs, info) -> vector, for an env that has none."""
     agent: AgentConfig = field(default_factory=AgentConfig)
-    """Agent hyperparameters (the paper's agent: Lillicrap et al. 2016, Appendix A)."""
+    """Agent hyperparameters (default: the default agent; `agent_config("paper")` is the paper's)."""
 
     def validate(self, episode_steps: int) -> None:
+        """ValueError naming the first bad field; `episode_steps`: the environment's time limit."""
         experiment = presets.get(self.experiment)
-        if self.task_list is not None:
+        if self.env is not None:
+            for name in ("task_list", "scale"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"--{name.replace('_', '-')} is a playroom option; it does not apply with --env")
+        elif self.env_kwargs is not None or self.rewards is not None:
+            raise ValueError("--env-kwargs and --rewards go with --env")
+        if self.env is not None:
+            pass
+        elif self.task_list is not None:
             if self.tasks != len(self.stream()):
                 raise ValueError(f"--tasks {self.tasks} disagrees with the {len(self.stream())} tasks of --task-list")
         elif self.tasks is not None and self.tasks not in experiment.streams:
             raise ValueError(
                 f"experiment {self.experiment!r} compares {experiment.task_counts} tasks, not {self.tasks}"
             )
-        check_training_steps(self.steps, episode_steps, self.agent)
-        if self.eval_every < 1 or self.eval_every % episode_steps:
+        # The playroom's episodes all last episode_steps, so a budget ends on an episode's end
+        # only at its multiples; an --env run ends at the first episode end from its budget on.
+        fixed = 1 if self.env is not None else episode_steps
+        check_training_steps(self.steps, fixed, self.agent)
+        if self.eval_every < 1 or self.eval_every % fixed:
             raise ValueError(
                 f"eval_every must be a positive multiple of the episode length ({episode_steps}), "
                 f"got {self.eval_every}"
@@ -101,18 +119,25 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
-        for name in ("intentional", "out", "task_list"):  # given but empty: no silent default
+        for name in ("intentional", "out", "task_list", "env", "rewards"):  # given but empty: no silent default
             if getattr(self, name) is not None and not str(getattr(self, name)).strip():
                 raise ValueError(f"--{name.replace('_', '-')} must not be empty")
         experiment = presets.get(self.experiment)
-        if self.task_list is not None:
+        if self.env is not None:
+            tasks = len(make_env_factory(self)().task_names)
+            if self.tasks is not None and self.tasks != tasks:
+                raise ValueError(f"--tasks {self.tasks} disagrees with the {tasks} heads of --env {self.env}")
+            intentional, scale = self.intentional, None
+            out = self.out or f"runs/{self.env.replace('/', '-')}-s{self.seed}"
+        elif self.task_list is not None:
             tasks = self.tasks if self.tasks is not None else len(self.stream())
             intentional = self.intentional or self.stream()[0]
         else:
             tasks = self.tasks if self.tasks is not None else experiment.task_counts[-1]
             intentional = self.intentional or experiment.intentional
-        out = self.out or f"runs/{self.experiment}-k{tasks}-s{self.seed}"
-        scale = self.scale if self.scale is not None else experiment.scale
+        if self.env is None:
+            out = self.out or f"runs/{self.experiment}-k{tasks}-s{self.seed}"
+            scale = self.scale if self.scale is not None else experiment.scale
         agent = dataclasses.replace(self.agent, precision=resolve_precision(self.agent.precision, tasks,
                                                                             self.agent.device),
                                     learner=resolve_learner(self.agent))
@@ -146,7 +171,7 @@ class TrainConfig:
         agent = data.pop("agent", {})
         for target, values in ((cls, data), (AgentConfig, agent)):
             _check_field_types(target, values)
-        return cls(agent=AgentConfig(**agent), **data)
+        return cls(agent=stored_agent_config(agent), **data)
 
 
 def _check_field_types(cls: type, values: dict[str, Any]) -> None:
@@ -172,8 +197,25 @@ def _check_field_types(cls: type, values: dict[str, Any]) -> None:
             raise ValueError(f"config field {name} must be {' or '.join(k.__name__ for k in kinds)}, got {value!r}")
 
 
-def make_env_factory(config: TrainConfig):
-    """A function that builds one unwrapped playroom for this run (training and test episodes)."""
+def make_env_factory(config: TrainConfig, render_mode: str | None = None):
+    """A function that builds one environment for this run (training and test episodes): an
+    unwrapped playroom, or with `config.env` that Gymnasium env as a `VectorRewardEnv` (made
+    with `render_mode`, if given, for videos)."""
+    if config.env is not None:
+        from iu.envs import VectorRewardEnv, load_reward_function, make_gymnasium_env, parse_env_kwargs
+
+        kwargs = parse_env_kwargs(config.env_kwargs)
+        if render_mode is not None:
+            kwargs = {**kwargs, "render_mode": render_mode}
+        reward_fn = load_reward_function(config.rewards) if config.rewards is not None else None
+        make_gymnasium_env(config.env, kwargs).close()  # a bad id or kwargs: one error, here
+
+        def make_vector_env() -> VectorRewardEnv:
+            return VectorRewardEnv(make_gymnasium_env(config.env, kwargs), rewards=reward_fn,
+                                   intentional=config.intentional)
+
+        return make_vector_env
+
     from iu.playroom import PlayroomEnv
 
     experiment = presets.get(config.experiment)
@@ -215,8 +257,7 @@ def train(config: TrainConfig, *, resume: bool = False, progress: bool = True) -
     config = config.resolved()
     make_env = make_env_factory(config)
     env = make_env()
-    episode_steps = env.config.episode_steps
-    config.validate(episode_steps)
+    config.validate(env.episode_steps)
     run_dir = Path(config.out)
     ckpt_path = run_dir / CHECKPOINT_NAME
     if run_dir.exists() and not run_dir.is_dir():
@@ -250,7 +291,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
     for stale in run_dir.glob(f".{CHECKPOINT_NAME}.*"):  # a temp file of a write that was killed
         stale.unlink()
     ckpt_path = run_dir / CHECKPOINT_NAME
-    episode_steps = env.config.episode_steps
+    episode_steps = env.episode_steps
     if config.threads:
         torch.set_num_threads(usable_threads(config.threads))
     num_heads = len(env.task_names)
@@ -341,7 +382,11 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
 
     if step == 0 and not metrics_rows:  # the initial level of every head, before any learning
         last_test = evaluate_log_checkpoint()
-    while step < config.steps:
+    # Evaluations (and checkpoints) happen at episode ends: at each multiple of eval_every for the
+    # playroom, whose episodes all end there, else at the first episode end after it; the run
+    # ends at the first episode end from config.steps on.
+    eval_due = False
+    while step < config.steps or episode_t:
         if episode_t == 0:
             obs, _ = env.reset()
             noise.reset()
@@ -349,18 +394,19 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         # Act: the behaviour head's greedy action plus exploration noise (OU: temporally correlated).
         learner.observe(obs)  # the normalisation statistics, if the agent keeps them
         action = noise(learner.act(obs[None], head)[0])
-        next_obs, _, _, _, info = env.step(action)
+        next_obs, _, terminated, truncated, info = env.step(action)
         rewards = info["rewards"]
         episode_t += 1
         step += 1
         # The time limit truncates; it is not a terminal state, so the target bootstraps (and no
-        # n-step return runs past it).
-        replay.add(obs, action, rewards, next_obs, False, last=episode_t == episode_steps)
+        # n-step return runs past it). A terminal state (an --env's own) does not bootstrap.
+        episode_end = terminated or truncated or episode_t == episode_steps
+        replay.add(obs, action, rewards, next_obs, terminated, last=episode_end)
         train_reward_sum += float(rewards[intentional])
         train_steps += 1
         head = schedule.step(rewards)
         obs = next_obs
-        if episode_t == episode_steps:
+        if episode_end:
             episode_t = 0
 
         # Learn: every head from the same replayed minibatch (paper eq. 2-4).
@@ -371,8 +417,10 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
                     losses[key] = losses.get(key, 0.0) + value
                     loss_counts[key] = loss_counts.get(key, 0) + 1
 
-        if step % config.eval_every == 0 or step == config.steps:
+        eval_due = eval_due or step % config.eval_every == 0 or step >= config.steps
+        if eval_due and episode_t == 0:
             last_test = evaluate_log_checkpoint()
+            eval_due = False
         if step % PROGRESS_EVERY == 0 or step == config.steps:
             write_json(run_dir / PROGRESS_NAME, {"step": step, "steps": config.steps,
                                                  "test_reward": None if last_test != last_test else last_test})

@@ -33,15 +33,41 @@ def rollout(run: LoadedRun, head: int, seed: int, camera: str = "top", render: b
     return frames, {k: np.array(v) for k, v in positions.items()}, np.array(rewards), env
 
 
+def env_rollout(run: LoadedRun, head: int, seed: int) -> tuple[list[np.ndarray], int]:
+    """One greedy episode of `head` in an --env run's environment, rendered as rgb_array: its
+    frames and the env's frame rate."""
+    from iu.experiments.train import make_env_factory
+
+    env = make_env_factory(run.config, render_mode="rgb_array")()
+    obs, _ = env.reset(seed=seed)
+    frames = [env.render()]
+    if not isinstance(frames[0], np.ndarray):
+        env.close()
+        raise ValueError(f"--env {run.config.env} does not render rgb_array frames (render() gave "
+                         f"{type(frames[0]).__name__})")
+    for _ in range(env.episode_steps):
+        obs, _, terminated, truncated, _ = env.step(run.learner.act(obs[None], np.array([head]))[0])
+        frames.append(env.render())
+        if terminated or truncated:
+            break
+    fps = int(env.env.metadata.get("render_fps") or 30)
+    env.close()
+    return frames, fps
+
+
 def write_video(run: LoadedRun, task: str, out: str | Path, seed: int = 0, camera: str = "angled",
                 fps: int | None = None) -> Path:
     """An MP4 of the head of `task` acting greedily for one episode."""
     import imageio.v2 as imageio
 
     head = run.head_index(task)
-    frames, _, rewards, env = rollout(run, head, seed, camera)
+    if run.config.env is not None:
+        frames, fps_env = env_rollout(run, head, seed)
+        fps = fps or fps_env
+    else:
+        frames, _, rewards, env = rollout(run, head, seed, camera)
+        fps = fps or int(round(1.0 / env.config.control_dt))
     out = _checked_out(out, ".mp4")
-    fps = fps or int(round(1.0 / env.config.control_dt))
     tmp = out.with_name(f".{out.stem}.partial.mp4")
     with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8) as writer:
         for frame in frames:
@@ -59,6 +85,9 @@ def write_strip(run: LoadedRun, task: str, out: str | Path, seed: int = 0, frame
     import matplotlib.pyplot as plt
 
     head = run.head_index(task)
+    if run.config.env is not None:
+        raise ValueError("--strip draws the playroom's object trajectories; for an --env run write the "
+                         "video (without --strip)")
     frames, positions, rewards, env = rollout(run, head, seed, camera)
     out = _checked_out(out, ".png")
     picks = np.linspace(0, len(frames) - 1, frames_shown).round().astype(int)

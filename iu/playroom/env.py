@@ -126,6 +126,11 @@ class PlayroomEnv(gymnasium.Env):
                                  f"{k} tasks; available: {self.task_names}") from None
         raise ValueError(f"intentional must be a task index or task text, got {intentional!r}")
 
+    @property
+    def episode_steps(self) -> int:
+        """An episode's length in control steps: the time limit (the playroom never terminates)."""
+        return self.config.episode_steps
+
     def _build_spaces(self) -> None:
         c = self.config
         n_rel = 2 * (len(c.blocks) + int(c.pad))
