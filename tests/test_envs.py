@@ -100,6 +100,17 @@ def test_intentional_by_name_or_index_and_a_clear_error_otherwise():
         VectorRewardEnv(make_gymnasium_env(POINT), intentional=4)
 
 
+def test_a_head_subset_learns_only_those_heads():
+    env = VectorRewardEnv(make_gymnasium_env(POINT), heads=["goal2", "0"], intentional="goal0")
+    assert env.task_names == ["goal2", "goal0"] and env.intentional_index == 1 and len(env.env_heads) == 4
+    env.reset(seed=0)
+    for _ in range(12):
+        _, reward, _, _, info = env.step(np.array([1.0, 1.0]))  # to goal 2's corner
+    assert info["rewards"].tolist() == [1.0, 0.0] and reward == 0.0
+    with pytest.raises(ValueError, match="names a head twice"):
+        VectorRewardEnv(make_gymnasium_env(POINT), heads=["goal1", "1"])
+
+
 def test_a_terminal_state_is_stored_as_one_and_the_time_limit_is_not(tmp_path):
     """Episodes end on the env's termination (stored done: no bootstrap) or its time limit
     (stored as an episode's last step, not done); evaluations wait for an episode's end."""
@@ -225,3 +236,31 @@ def test_the_api_page_s_examples_run(tmp_path, monkeypatch):
     for block in blocks:
         exec(compile(block, "docs/api.md", "exec"), {})
     assert (tmp_path / "runs" / "my-goals" / "metrics.jsonl").is_file()
+
+
+def test_a_sweep_over_an_env_compares_head_subsets(tmp_path, capsys):
+    """`iu sweep --env`: one run per head subset and seed, named by head count, resumable, plotted."""
+    out = tmp_path / "sweep"
+    args = ["sweep", "--env", POINT, "--heads", "goal1; all", "--intentional", "goal1", "--seeds", "2",
+            "--steps", "600", "--eval-every", "300", "--eval-episodes", "1", "--eval-episodes-intentional", "2",
+            "--workers", "1", "--warmup", "200", "--replay-size", "2000", "--out", str(out), "--quiet"]
+    assert main(args) == 0
+    names = sorted(p.name for p in out.iterdir() if p.is_dir())
+    assert names == ["k1-fixed-s0", "k1-fixed-s1", "k4-fixed-s0", "k4-fixed-s1"]
+    ddpg = json.loads((out / "k1-fixed-s0" / "config.json").read_text())
+    iu_run = json.loads((out / "k4-fixed-s1" / "config.json").read_text())
+    assert ddpg["task_names"] == ["goal1"] and ddpg["intentional_index"] == 0 and ddpg["seed"] == 0
+    assert iu_run["task_names"][iu_run["intentional_index"]] == "goal1" and iu_run["seed"] == 1
+    before = (out / "k4-fixed-s1" / "metrics.jsonl").read_text()
+    assert main(args) == 0  # everything finished: nothing reruns
+    assert (out / "k4-fixed-s1" / "metrics.jsonl").read_text() == before
+    assert main(["plot", str(out), "--out", str(tmp_path / "plots")]) == 0
+    assert (tmp_path / "plots" / "intentional-fixed.png").is_file()
+    capsys.readouterr()
+    assert main(["sweep", "--env", POINT, "--heads", "goal1;goal2", "--out", str(tmp_path / "x")]) == 2
+    assert "must differ in size" in capsys.readouterr().err
+    assert main(["sweep", "--heads", "goal1", "--out", str(tmp_path / "x")]) == 2
+    assert "go with --env" in capsys.readouterr().err
+    assert main(["sweep", "--env", POINT, "--tasks", "1", "--out", str(tmp_path / "x")]) == 2
+    assert "with --env give head subsets with --heads" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

@@ -80,7 +80,8 @@ class VectorRewardEnv:
     """`env` (a Gymnasium environment, its TimeLimit included) with a reward vector; see the module."""
 
     def __init__(self, env: gymnasium.Env, *, rewards: RewardFn | None = None,
-                 intentional: int | str | None = None, episode_steps: int | None = None):
+                 intentional: int | str | None = None, episode_steps: int | None = None,
+                 heads: Sequence[int | str] | None = None):
         if not isinstance(env.action_space, spaces.Box):
             raise ValueError(f"the IU agent needs a continuous (Box) action space; "
                              f"{_env_name(env)} has {env.action_space}")
@@ -101,8 +102,12 @@ class VectorRewardEnv:
             raise ValueError(f"{_env_name(env)} has no time limit (max_episode_steps): give it one, for example "
                              f"gymnasium.make(id, max_episode_steps=1000)")
         self.episode_steps = int(limit)
-        self.task_names = self._head_names()
-        self.intentional_index = self._resolve_intentional(intentional)
+        self.env_heads = self._head_names()  # every head the env has
+        self._selected = None if heads is None else [self._head_index(h, self.env_heads) for h in heads]
+        if self._selected is not None and len(set(self._selected)) != len(self._selected):
+            raise ValueError(f"--heads names a head twice: {', '.join(map(str, heads))}")
+        self.task_names = self.env_heads if self._selected is None else [self.env_heads[i] for i in self._selected]
+        self.intentional_index = 0 if intentional is None else self._head_index(intentional, self.task_names)
 
     # ---- the playroom's interface ---------------------------------------------------------
     @property
@@ -142,11 +147,12 @@ class VectorRewardEnv:
         else:
             raw, source = [reward], "the scalar reward"
         vector = np.asarray(raw, dtype=np.float64)
-        expected = getattr(self, "task_names", None)
+        expected = getattr(self, "env_heads", None)
         if vector.ndim != 1 or (expected is not None and vector.shape[0] != len(expected)) or not vector.size:
             want = f"a vector of {len(expected)} rewards" if expected is not None else "a vector of rewards"
             raise ValueError(f"{_env_name(self.env)}: {source} must be {want} at every step, got {raw!r}")
-        return vector
+        selected = getattr(self, "_selected", None)
+        return vector if selected is None else vector[selected]
 
     def _head_names(self) -> list[str]:
         base = self.env.unwrapped
@@ -172,20 +178,18 @@ class VectorRewardEnv:
             return None
         return len(self._reward_vector(obs, action, next_obs, reward, info))
 
-    def _resolve_intentional(self, intentional: int | str | None) -> int:
-        if intentional is None:
-            return 0
-        if isinstance(intentional, str) and intentional.strip().lstrip("-").isdigit():
-            intentional = int(intentional)
-        if isinstance(intentional, int) and not isinstance(intentional, bool):
-            if not 0 <= intentional < len(self.task_names):
-                raise ValueError(f"--intentional {intentional}: {_env_name(self.env)} has heads "
-                                 f"0..{len(self.task_names) - 1} ({', '.join(self.task_names)})")
-            return intentional
-        if intentional in self.task_names:
-            return self.task_names.index(intentional)
-        raise ValueError(f"--intentional {intentional!r} is not a head of {_env_name(self.env)}: "
-                         f"{', '.join(self.task_names)}")
+    def _head_index(self, head: int | str, names: list[str]) -> int:
+        """The index in `names` of a head given by name or index."""
+        if isinstance(head, str) and head.strip().lstrip("-").isdigit():
+            head = int(head)
+        if isinstance(head, int) and not isinstance(head, bool):
+            if not 0 <= head < len(names):
+                raise ValueError(f"head {head}: {_env_name(self.env)} has heads 0..{len(names) - 1} "
+                                 f"({', '.join(names)})")
+            return head
+        if isinstance(head, str) and head.strip() in names:
+            return names.index(head.strip())
+        raise ValueError(f"{head!r} is not a head of {_env_name(self.env)}: {', '.join(names)}")
 
     # ---- observations ---------------------------------------------------------------------
     def _obs_parts(self, space) -> list:

@@ -104,10 +104,40 @@ class SweepConfig:
     """Sweep folder; default sweeps/<experiment>."""
     agent: "AgentConfig | None" = None
     """Agent hyperparameters of every run (default: the default agent, `AgentConfig()`)."""
+    env: str | None = None
+    """A registered Gymnasium id to train on instead of the playroom (as `iu train --env`); the
+    runs then compare head subsets (`heads`) instead of the preset's task counts."""
+    env_kwargs: str | None = None
+    """Keyword arguments of gymnasium.make for `env`, as a JSON object."""
+    rewards: str | None = None
+    """For `env`: module:function that computes the reward vector (as `iu train --rewards`)."""
+    heads: list[str] | None = None
+    """For `env`: the head subsets to compare, each names or indices separated by commas, or
+    "all" (default ["all"]); each must hold the intentional head, and their sizes differ (a run
+    folder is named by its head count)."""
+    intentional: str | None = None
+    """For `env`: the intentional head of every run, a name or an index (default the env's first)."""
+
+    def _env_run(self, subset: str) -> "TrainConfig":
+        """The TrainConfig of this env sweep's runs for one head subset, before seed and folder."""
+        from iu.experiments.train import TrainConfig
+
+        return TrainConfig(env=self.env, env_kwargs=self.env_kwargs, rewards=self.rewards,
+                           heads=None if subset.strip() == "all" else subset, intentional=self.intentional,
+                           steps=self.steps, eval_every=self.eval_every, out="-")
 
     def resolved(self) -> "SweepConfig":
         """A copy with the defaults that depend on the preset or the machine filled in."""
         experiment = presets.get(self.experiment)
+        if self.env is not None:
+            heads = list(self.heads or ["all"])
+            counts = [self._env_run(subset).resolved().tasks for subset in heads]
+            if len(set(counts)) != len(counts):
+                raise ValueError(f"--heads subsets must differ in size (a run folder is named by its head count): "
+                                 f"{'; '.join(heads)} have {counts} heads")
+            return dataclasses.replace(self, tasks=counts, heads=heads, schedules=list(self.schedules),
+                                       workers=self.workers if self.workers is not None else (os.cpu_count() or 1),
+                                       out=self.out or str(Path("sweeps") / self.env.replace("/", "-")))
         return dataclasses.replace(
             self,
             tasks=list(self.tasks) if self.tasks is not None else experiment.task_counts,
@@ -121,7 +151,16 @@ class SweepConfig:
         experiment = presets.get(self.experiment)  # ValueError listing the presets
         if _not_int(self.seeds) or self.seeds < 1:
             raise ValueError(f"seeds must be a positive number of seeds, got {self.seeds!r}")
-        if self.tasks is not None:
+        if self.env is None and any(getattr(self, n) is not None for n in ("env_kwargs", "rewards", "heads")):
+            raise ValueError("--env-kwargs, --rewards and --heads go with --env")
+        if self.env is not None and self.heads is not None and not self.heads:
+            raise ValueError("--heads must name at least one head subset")
+        if self.env is not None and self.tasks is not None and (self.heads is None or len(self.tasks) != len(self.heads)):
+            # (a resolved env sweep holds its subsets' head counts in tasks)
+            raise ValueError("--tasks counts the playroom's streams; with --env give head subsets with --heads")
+        if self.env is not None:
+            pass
+        elif self.tasks is not None:
             if not self.tasks:
                 raise ValueError("tasks must name at least one task count")
             for count in self.tasks:
@@ -146,6 +185,8 @@ class SweepConfig:
         from iu.agent import AgentConfig
         from iu.agent.config import check_training_steps
 
+        if self.env is not None:
+            episode = 1  # an --env run ends at the first episode end from its budget on
         check_training_steps(self.steps, episode, self.agent if self.agent is not None else AgentConfig())
         if _not_int(self.eval_every) or self.eval_every < 1 or self.eval_every % episode:
             raise ValueError(
@@ -220,6 +261,13 @@ def plan(config: SweepConfig) -> list["TrainConfig"]:
     runs = []
     for seed in range(config.seeds):
         for schedule in config.schedules:
+            if config.env is not None:
+                for count, subset in zip(config.tasks, config.heads):
+                    runs.append(dataclasses.replace(
+                        config._env_run(subset), seed=seed, out=str(Path(config.out) / run_name(count, schedule, seed)),
+                        eval_episodes=config.eval_episodes, eval_episodes_intentional=config.eval_episodes_intentional,
+                        schedule=schedule, save_replay=config.save_replay, threads=threads, agent=agent).resolved())
+                continue
             for count in config.tasks:
                 runs.append(TrainConfig(
                     experiment=config.experiment,
@@ -810,6 +858,14 @@ def _int_list(text: str, flag: str) -> list[int]:
     return values
 
 
+def _subsets(text: str) -> list[str]:
+    """`--heads`'s head subsets, separated by ";"."""
+    subsets = [part.strip() for part in text.split(";") if part.strip(" ,")]
+    if not subsets:
+        raise ValueError(f'--heads: expected head subsets separated by ";", like "goal1;all"; got {text!r}')
+    return subsets
+
+
 def _str_list(text: str, flag: str) -> list[str]:
     values = [part.strip() for part in text.split(",") if part.strip()]
     if not values:
@@ -860,7 +916,18 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
                    help='run on Ray: alone, a local Ray with W CPUs; or a cluster address such as '
                    '"auto" or "ray://head:10001" (checkpoints stay on the nodes\' disks)')
-    p.add_argument("--out", default=None, metavar="DIR", help="sweep folder (default sweeps/EXPERIMENT)")
+    p.add_argument("--out", default=None, metavar="DIR", help="sweep folder (default sweeps/EXPERIMENT, or sweeps/ENV)")
+    p.add_argument("--env", default=None, metavar="ID",
+                   help="a registered Gymnasium id instead of the playroom (as iu train --env, docs/api.md)")
+    p.add_argument("--env-kwargs", default=None, metavar="JSON", help="with --env: keyword arguments of gymnasium.make")
+    p.add_argument("--rewards", default=None, metavar="MODULE:FUNCTION",
+                   help="with --env: the function that computes the reward vector")
+    p.add_argument("--heads", default=None, metavar="SUBSET;SUBSET",
+                   help='with --env: the head subsets to compare, separated by ";", each names or indices '
+                   'separated by commas, or "all" (default all); for example "goal1;all" compares DDPG on '
+                   "goal1 with the IU agent on every head")
+    p.add_argument("--intentional", default=None, metavar="HEAD",
+                   help="with --env: the intentional head, a name or an index (default the first)")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     own = {a.dest for a in p._actions}
     group = p.add_argument_group("agent hyperparameters (the same for every run)")
@@ -878,6 +945,8 @@ def config_from_args(args: argparse.Namespace) -> SweepConfig:
         raise ValueError("give either --full or --steps, not both")
     steps = experiment.full_steps if args.full else (args.steps if args.steps is not None else 20_000)
     agent = agent_from_args(args, getattr(args, "sweep_agent_fields", []))
+    if args.env is not None and args.tasks is not None:
+        raise ValueError("--tasks counts the playroom's streams; with --env give head subsets with --heads")
     config = SweepConfig(
         experiment=args.experiment,
         seeds=args.seeds,
@@ -892,6 +961,11 @@ def config_from_args(args: argparse.Namespace) -> SweepConfig:
         ray=args.ray,
         out=args.out,
         agent=agent,
+        env=args.env,
+        env_kwargs=args.env_kwargs,
+        rewards=args.rewards,
+        heads=_subsets(args.heads) if args.heads is not None else None,
+        intentional=args.intentional,
     )
     config.validate()
     return config
@@ -907,7 +981,7 @@ def main(args: argparse.Namespace) -> int:
     runs = plan(config)
     where = f"Ray ({config.ray})" if config.ray else (
         "this process" if config.workers == 1 else f"{min(config.workers, len(runs))} worker processes")
-    print(f"sweep {config.experiment}: {_count(len(runs), 'run')} ({_count(len(config.tasks), 'task count')}"
+    print(f"sweep {config.env or config.experiment}: {_count(len(runs), 'run')} ({_count(len(config.tasks), 'task count')}"
           f" x {_count(len(config.schedules), 'schedule')} x {_count(config.seeds, 'seed')}, "
           f"{config.steps} steps each) in {config.out}, on {where}")
     try:

@@ -75,6 +75,8 @@ class TrainConfig:
     """Keyword arguments of gymnasium.make for --env, as a JSON object."""
     rewards: str | None = None
     """For --env: module:function that computes the reward vector, (obs, action, next_obs, info) -> vector, for an env that has none."""
+    heads: str | None = None
+    """For --env: the heads to learn, names or indices separated by commas, the intentional one among them (default: every head of the env)."""
     agent: AgentConfig = field(default_factory=AgentConfig)
     """Agent hyperparameters (default: the default agent; `agent_config("paper")` is the paper's)."""
 
@@ -85,8 +87,8 @@ class TrainConfig:
             for name in ("task_list", "scale"):
                 if getattr(self, name) is not None:
                     raise ValueError(f"--{name.replace('_', '-')} is a playroom option; it does not apply with --env")
-        elif self.env_kwargs is not None or self.rewards is not None:
-            raise ValueError("--env-kwargs and --rewards go with --env")
+        elif self.env_kwargs is not None or self.rewards is not None or self.heads is not None:
+            raise ValueError("--env-kwargs, --rewards and --heads go with --env")
         if self.env is not None:
             pass
         elif self.task_list is not None:
@@ -119,7 +121,7 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
-        for name in ("intentional", "out", "task_list", "env", "rewards"):  # given but empty: no silent default
+        for name in ("intentional", "out", "task_list", "env", "rewards", "heads"):  # given but empty: no silent default
             if getattr(self, name) is not None and not str(getattr(self, name)).strip():
                 raise ValueError(f"--{name.replace('_', '-')} must not be empty")
         experiment = presets.get(self.experiment)
@@ -208,11 +210,12 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
         if render_mode is not None:
             kwargs = {**kwargs, "render_mode": render_mode}
         reward_fn = load_reward_function(config.rewards) if config.rewards is not None else None
+        heads = None if config.heads is None else [h.strip() for h in config.heads.split(",") if h.strip()]
         make_gymnasium_env(config.env, kwargs).close()  # a bad id or kwargs: one error, here
 
         def make_vector_env() -> VectorRewardEnv:
             return VectorRewardEnv(make_gymnasium_env(config.env, kwargs), rewards=reward_fn,
-                                   intentional=config.intentional)
+                                   intentional=config.intentional, heads=heads)
 
         return make_vector_env
 
