@@ -16,6 +16,8 @@ from iu.playroom import register as _register_envs  # noqa: E402
 
 _register_envs()
 
+from iu.envs.fetch import register as _register_fetch  # noqa: E402
 from iu.envs.point import register as _register_point  # noqa: E402
 
 _register_point()
+_register_fetch()

@@ -264,3 +264,28 @@ def test_a_sweep_over_an_env_compares_head_subsets(tmp_path, capsys):
     assert main(["sweep", "--env", POINT, "--tasks", "1", "--out", str(tmp_path / "x")]) == 2
     assert "with --env give head subsets with --heads" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_fetch_push_has_its_reward_vector_and_trains(tmp_path):
+    """iu/FetchPush-v0 (the robotics extra): a gripper driven to the block earns `reach`, none
+    of the heads is rewarded at the start; and `iu train --env` runs on it."""
+    pytest.importorskip("gymnasium_robotics")
+    env = VectorRewardEnv(make_gymnasium_env("iu/FetchPush-v0"))
+    assert env.task_names == ["reach", "moved", "push", "lift"]
+    assert env.observation_keys == ["achieved_goal", "desired_goal", "observation"] and env.episode_steps == 50
+    obs, _ = env.reset(seed=0)
+    seen = []
+    for _ in range(50):
+        block, grip = obs[0:3], obs[6:9]  # achieved_goal is the block; observation starts with the gripper
+        obs, _, _, truncated, info = env.step(np.r_[np.clip((block - grip) * 20, -1, 1), 1.0])
+        seen.append(info["rewards"])
+        if truncated:
+            break
+    seen = np.array(seen)
+    assert seen[:, 0].any(), "the gripper never reached the block"
+    assert seen[0].tolist() == [0, 0, 0, 0]
+    out = tmp_path / "run"
+    assert main(["train", "--env", "iu/FetchPush-v0", "--steps", "300", "--eval-every", "300", "--eval-episodes", "1",
+                 "--eval-episodes-intentional", "1", "--warmup", "100", "--intentional", "push", "--threads", "1",
+                 "--out", str(out), "--quiet"]) == 0
+    assert json.loads((out / "config.json").read_text())["intentional_index"] == 2

@@ -66,7 +66,10 @@ def make_gymnasium_env(env_id: str, kwargs: dict | None = None) -> gymnasium.Env
                 registry = importlib.import_module(module)
             except ImportError:
                 raise ValueError(f"--env {env_id} needs {module}: pip install -e '.[{extra}]'") from None
-            if module == "gymnasium_robotics" and hasattr(gymnasium, "register_envs"):
+            if module == "gymnasium_robotics":
+                from iu.envs.fetch import _mujoco4_joint_types
+
+                _mujoco4_joint_types()
                 gymnasium.register_envs(registry)
     try:
         return gymnasium.make(env_id, **(kwargs or {}))
@@ -154,14 +157,20 @@ class VectorRewardEnv:
         selected = getattr(self, "_selected", None)
         return vector if selected is None else vector[selected]
 
+    def _env_attr(self, name: str):
+        """An attribute of the env or of any of its wrappers (None if none has it)."""
+        try:
+            return self.env.get_wrapper_attr(name)
+        except AttributeError:
+            return None
+
     def _head_names(self) -> list[str]:
-        base = self.env.unwrapped
-        names = getattr(base, "task_names", None)
+        names = self._env_attr("task_names")
         if names is None:
             names = getattr(self.reward_fn, "names", None)
         if names is not None:
             return [str(n) for n in names]
-        reward_space = getattr(base, "reward_space", None)
+        reward_space = self._env_attr("reward_space")
         if reward_space is not None and getattr(reward_space, "shape", None):
             return [f"r{i}" for i in range(int(np.prod(reward_space.shape)))]
         size = self._probe_reward_size()
