@@ -289,3 +289,22 @@ def test_fetch_push_has_its_reward_vector_and_trains(tmp_path):
                  "--eval-episodes-intentional", "1", "--warmup", "100", "--intentional", "push", "--threads", "1",
                  "--out", str(out), "--quiet"]) == 0
     assert json.loads((out / "config.json").read_text())["intentional_index"] == 2
+
+
+def test_clipped_targets_take_the_env_s_reward_range_or_refuse_a_reward_outside_theirs(tmp_path):
+    """MO-Gymnasium's reward_space gives the range; without one, a reward outside
+    [reward_min, reward_max] stops the run with the flags that fix it."""
+    bounded = TrainConfig(env=POINT, env_kwargs='{"reward_format": "vector"}', out=str(tmp_path / "a")).resolved()
+    assert (bounded.agent.reward_min, bounded.agent.reward_max) == (0.0, 1.0)
+    pytest.importorskip("mo_gymnasium")
+    mo = TrainConfig(env="mo-mountaincarcontinuous-v0", out=str(tmp_path / "b")).resolved()
+    assert (mo.agent.reward_min, mo.agent.reward_max) == (-1.0, 0.0)
+    given = TrainConfig(env="mo-mountaincarcontinuous-v0", out=str(tmp_path / "c"),
+                        agent=agent_config(reward_min=-2.0, reward_max=0.5)).resolved()
+    assert (given.agent.reward_min, given.agent.reward_max) == (-2.0, 0.5)  # the user's range wins
+    wrong = TrainConfig(env="mo-mountaincarcontinuous-v0", heads="r0", steps=400, eval_every=400, eval_episodes=1,
+                        eval_episodes_intentional=1, out=str(tmp_path / "d"), threads=1,
+                        agent=agent_config(**{**SMALL, "reward_min": 0.0, "reward_max": 2.0}))
+    with pytest.raises(ValueError, match=r"a reward of -1.0 at step 1 is outside \[reward_min, reward_max\] = "
+                                         r"\[0.0, 2.0\].*--reward-min and --reward-max, or --target-clip false"):
+        train(wrong, progress=False)

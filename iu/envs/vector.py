@@ -112,6 +112,20 @@ class VectorRewardEnv:
         self.task_names = self.env_heads if self._selected is None else [self.env_heads[i] for i in self._selected]
         self.intentional_index = 0 if intentional is None else self._head_index(intentional, self.task_names)
 
+    @property
+    def reward_bounds(self) -> tuple[float, float] | None:
+        """The smallest and largest reward any learned head can get, from the env's `reward_space`
+        where it has finite bounds (MO-Gymnasium's), else None (not known)."""
+        space = self._env_attr("reward_space")
+        if not isinstance(space, spaces.Box):
+            return None
+        low, high = np.broadcast_to(space.low, space.shape).reshape(-1), np.broadcast_to(space.high, space.shape).reshape(-1)
+        if self._selected is not None:
+            low, high = low[self._selected], high[self._selected]
+        if not (np.isfinite(low).all() and np.isfinite(high).all()):
+            return None
+        return float(low.min()), float(high.max())
+
     # ---- the playroom's interface ---------------------------------------------------------
     @property
     def np_random(self) -> np.random.Generator:

@@ -125,8 +125,16 @@ class TrainConfig:
             if getattr(self, name) is not None and not str(getattr(self, name)).strip():
                 raise ValueError(f"--{name.replace('_', '-')} must not be empty")
         experiment = presets.get(self.experiment)
+        agent = self.agent
         if self.env is not None:
-            tasks = len(make_env_factory(self)().task_names)
+            env = make_env_factory(self)()
+            tasks = len(env.task_names)
+            bounds = env.reward_bounds
+            env.close()
+            default_bounds = (AgentConfig.reward_min, AgentConfig.reward_max)
+            if bounds is not None and (agent.reward_min, agent.reward_max) == default_bounds:
+                # the clipped targets' range is the env's own (MO-Gymnasium's reward_space)
+                agent = dataclasses.replace(agent, reward_min=bounds[0], reward_max=bounds[1])
             if self.tasks is not None and self.tasks != tasks:
                 raise ValueError(f"--tasks {self.tasks} disagrees with the {tasks} heads of --env {self.env}")
             intentional, scale = self.intentional, None
@@ -140,9 +148,8 @@ class TrainConfig:
         if self.env is None:
             out = self.out or f"runs/{self.experiment}-k{tasks}-s{self.seed}"
             scale = self.scale if self.scale is not None else experiment.scale
-        agent = dataclasses.replace(self.agent, precision=resolve_precision(self.agent.precision, tasks,
-                                                                            self.agent.device),
-                                    learner=resolve_learner(self.agent))
+        agent = dataclasses.replace(agent, precision=resolve_precision(agent.precision, tasks, agent.device),
+                                    learner=resolve_learner(agent))
         return dataclasses.replace(self, tasks=tasks, out=out, scale=scale, intentional=intentional, agent=agent)
 
     def stream(self) -> list[str]:
@@ -389,6 +396,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
     # playroom, whose episodes all end there, else at the first episode end after it; the run
     # ends at the first episode end from config.steps on.
     eval_due = False
+    clip_range = (agent_cfg.reward_min, agent_cfg.reward_max) if agent_cfg.target_clip else None
     while step < config.steps or episode_t:
         if episode_t == 0:
             obs, _ = env.reset()
@@ -399,6 +407,12 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         action = noise(learner.act(obs[None], head)[0])
         next_obs, _, terminated, truncated, info = env.step(action)
         rewards = info["rewards"]
+        if clip_range is not None and not (clip_range[0] <= rewards.min() and rewards.max() <= clip_range[1]):
+            bad = rewards.min() if rewards.min() < clip_range[0] else rewards.max()
+            raise ValueError(f"a reward of {float(bad)!r} at step "
+                             f"{step + 1} is outside [reward_min, reward_max] = {list(clip_range)}, the range the "
+                             f"clipped TD targets assume: give this env's range with --reward-min and "
+                             f"--reward-max, or --target-clip false")
         episode_t += 1
         step += 1
         # The time limit truncates; it is not a terminal state, so the target bootstraps (and no
