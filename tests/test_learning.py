@@ -3,8 +3,8 @@
 The 18-task stream of fig3-left follows near(red, blue); the eight fist-direction heads
 (north/south/east/west of the fist relative to each block) are never followed, so whatever they
 learn they learn off-policy from the intentional head's experience: the paper's mechanism.
-They start near their chance level (about 0.5) and, in the runs measured while writing this
-test, reached 0.96-0.99 within 4,000 steps.
+They start near their chance level (about 0.5) and, in the paper agent's runs measured while
+writing this test, reached 0.96-0.99 within 4,000 steps; the test trains the default agent.
 """
 
 from __future__ import annotations
