@@ -101,7 +101,10 @@ def _cmd_eval_scripted(args: argparse.Namespace) -> int:
     if args.run is not None:  # the run's scene and intentional task, unless given
         from iu.experiments.train import load_run_config
 
-        config = load_run_config(args.run).resolved()
+        config = load_run_config(args.run)
+        if config.env is not None:
+            raise ValueError(f"--scripted is the playroom's pusher; {args.run} trains on --env {config.env}")
+        config = config.resolved()
         experiment, task, scale = experiment or config.experiment, task or config.intentional, config.scale
     if experiment is None:
         raise ValueError("--scripted needs --experiment NAME (or a run folder)")

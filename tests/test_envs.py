@@ -109,6 +109,13 @@ def test_a_head_subset_learns_only_those_heads():
     assert info["rewards"].tolist() == [1.0, 0.0] and reward == 0.0
     with pytest.raises(ValueError, match="names a head twice"):
         VectorRewardEnv(make_gymnasium_env(POINT), heads=["goal1", "1"])
+    # --intentional names a head of the env (an index among all its heads), whatever the subset
+    assert VectorRewardEnv(make_gymnasium_env(POINT), heads=["1", "3"], intentional="1").intentional_index == 0
+    assert VectorRewardEnv(make_gymnasium_env(POINT), heads=["3"], intentional="3").task_names == ["goal3"]
+    with pytest.raises(ValueError, match="the intentional head 'goal0' is not among --heads goal1, goal3"):
+        VectorRewardEnv(make_gymnasium_env(POINT), heads=["1", "3"], intentional="goal0")
+    with pytest.raises(ValueError, match="--heads names no head"):
+        VectorRewardEnv(make_gymnasium_env(POINT), heads=[])
 
 
 def test_a_terminal_state_is_stored_as_one_and_the_time_limit_is_not(tmp_path):
@@ -177,6 +184,9 @@ def test_the_heads_of_a_foreign_env_learn_from_one_stream(tmp_path):
     (["--env", POINT, "--rewards", "no_such_module:f"], "cannot import 'no_such_module'"),
     (["--env", POINT, "--task-list", "near(red, blue)"], "--task-list is a playroom option"),
     (["--rewards", "iu.envs.point:goal_rewards"], "go with --env"),
+    (["--env", POINT, "--scale", "1.5"], "--scale is a playroom option"),
+    (["--env", POINT, "--heads", " , "], "--heads must not be empty"),
+    (["--env", POINT, "--heads", "goal1", "--intentional", "goal2"], "'goal2' is not among --heads goal1"),
     (["--env", POINT, "--intentional", "goal7"], "'goal7' is not a head"),
 ])
 def test_bad_env_input_is_one_clear_line(args, message, tmp_path, capsys):
@@ -257,10 +267,15 @@ def test_a_sweep_over_an_env_compares_head_subsets(tmp_path, capsys):
     assert main(["plot", str(out), "--out", str(tmp_path / "plots")]) == 0
     assert (tmp_path / "plots" / "intentional-fixed.png").is_file()
     capsys.readouterr()
-    assert main(["sweep", "--env", POINT, "--heads", "goal1;goal2", "--out", str(tmp_path / "x")]) == 2
+    assert main(["sweep", "--env", POINT, "--heads", "goal1;goal1", "--intentional", "goal1", "--out",
+                 str(tmp_path / "x")]) == 2
     assert "must differ in size" in capsys.readouterr().err
     assert main(["sweep", "--heads", "goal1", "--out", str(tmp_path / "x")]) == 2
     assert "go with --env" in capsys.readouterr().err
+    assert main(["sweep", "--intentional", "goal1", "--out", str(tmp_path / "x")]) == 2
+    assert "go with --env" in capsys.readouterr().err
+    assert main(["sweep", "--env", POINT, "--heads", "goal1;all", "--out", str(tmp_path / "x")]) == 2
+    assert "the intentional head 'goal0' is not among --heads goal1" in capsys.readouterr().err
     assert main(["sweep", "--env", POINT, "--tasks", "1", "--out", str(tmp_path / "x")]) == 2
     assert "with --env give head subsets with --heads" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
@@ -306,5 +321,27 @@ def test_clipped_targets_take_the_env_s_reward_range_or_refuse_a_reward_outside_
                         eval_episodes_intentional=1, out=str(tmp_path / "d"), threads=1,
                         agent=agent_config(**{**SMALL, "reward_min": 0.0, "reward_max": 2.0}))
     with pytest.raises(ValueError, match=r"a reward of -1.0 at step 1 is outside \[reward_min, reward_max\] = "
-                                         r"\[0.0, 2.0\].*--reward-min and --reward-max, or --target-clip false"):
+                                         r"\[0.0, 2.0\].*train again in a new --out.*--reward-min and --reward-max, or with "
+                                         r"--target-clip false"):
         train(wrong, progress=False)
+
+
+def test_the_plots_place_an_env_run_s_evaluations_at_the_multiples_they_follow():
+    from iu.experiments.plots import _nominal_steps
+
+    config = {"env": POINT, "eval_every": 300, "steps": 900}
+    assert _nominal_steps(np.array([0, 318, 612, 915]), config).tolist() == [0, 300, 600, 900]
+    assert _nominal_steps(np.array([0, 1012]), {**config, "steps": 1000}).tolist() == [0, 1000]
+    assert _nominal_steps(np.array([0, 318]), {**config, "env": None}).tolist() == [0, 318]  # the playroom's
+
+
+def test_a_video_and_the_scripted_level_of_an_env_run(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "--env", POINT, "--heads", "all", "--steps", "300", "--eval-every", "300",
+                 "--eval-episodes", "1", "--eval-episodes-intentional", "1", "--warmup", "100", "--threads", "1",
+                 "--out", str(out), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["eval", str(out), "--scripted"]) == 2
+    assert "--scripted is the playroom's pusher" in capsys.readouterr().err
+    assert main(["video", str(out), "--task", "goal3", "--strip"]) == 2
+    assert "--strip draws the playroom's object trajectories" in capsys.readouterr().err

@@ -227,3 +227,20 @@ def test_run_files_follow_the_umask(tmp_path):
         os.umask(old)
     for name in ("config.json", "metrics.jsonl", "checkpoint.pt", "progress.json"):
         assert (run / name).stat().st_mode & 0o777 == 0o644, name
+
+
+def test_a_count_task_s_rewards_set_the_clipped_targets_range():
+    """Count tasks give rewards above 1 (the cubes far from the fist): the default agent's
+    clipped targets take the task list's largest possible reward instead of stopping on it."""
+    from iu.agent import agent_config
+
+    config = TrainConfig(experiment="fig5-left", task_list="far(fist, cube); near(red, blue)", tasks=2,
+                         out="unused").resolved()
+    from iu.playroom import PlayroomEnv
+
+    bound = PlayroomEnv(blocks=3, tasks=["far(fist, cube)"], intentional=0).compiled.max_value  # the static bound
+    assert bound > 1 and (config.agent.reward_min, config.agent.reward_max) == (0.0, float(bound))
+    given = TrainConfig(experiment="fig5-left", task_list="far(fist, cube)", tasks=1, out="unused",
+                        agent=agent_config(reward_max=3.0)).resolved()
+    assert given.agent.reward_max == 3.0
+    assert TrainConfig(out="unused").resolved().agent.reward_max == 1.0

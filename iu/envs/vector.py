@@ -107,10 +107,21 @@ class VectorRewardEnv:
         self.episode_steps = int(limit)
         self.env_heads = self._head_names()  # every head the env has
         self._selected = None if heads is None else [self._head_index(h, self.env_heads) for h in heads]
+        if self._selected is not None and not self._selected:
+            raise ValueError("--heads names no head")
         if self._selected is not None and len(set(self._selected)) != len(self._selected):
             raise ValueError(f"--heads names a head twice: {', '.join(map(str, heads))}")
         self.task_names = self.env_heads if self._selected is None else [self.env_heads[i] for i in self._selected]
-        self.intentional_index = 0 if intentional is None else self._head_index(intentional, self.task_names)
+        # The intentional head, by its name or its index among the env's heads (default: the
+        # first head learned).
+        if intentional is None:
+            self.intentional_index = 0
+        else:
+            chosen = self._head_index(intentional, self.env_heads)
+            if self._selected is not None and chosen not in self._selected:
+                raise ValueError(f"the intentional head {self.env_heads[chosen]!r} is not among --heads "
+                                 f"{', '.join(self.task_names)}")
+            self.intentional_index = chosen if self._selected is None else self._selected.index(chosen)
 
     @property
     def reward_bounds(self) -> tuple[float, float] | None:

@@ -70,9 +70,8 @@ class Evaluator:
 
     def run(self, act: Callable[[np.ndarray, np.ndarray], np.ndarray], seed: int) -> EvalResult:
         """Run one greedy episode in every slot; `act(obs[N], heads[N]) -> actions[N]`. An episode
-        that terminates before the time limit scores 0 for its remaining steps; success is the
-        env's `info["is_success"]` at the episode's end where it reports one, else a rewarded
-        last step."""
+        that terminates before the time limit scores 0 for its remaining steps; success is a
+        rewarded last step of the head's own task."""
         seeds = np.random.SeedSequence(seed).generate_state(len(self.envs))
         obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(self.envs, seeds)])
         total = np.zeros(len(self.envs))
@@ -86,7 +85,7 @@ class Evaluator:
                     obs[i], _, terminated, truncated, info = envs[i].step(actions[i])
                     reward = info["rewards"][slot_heads[i]]
                     total[i] += reward
-                    success[i] = float(info["is_success"]) > 0 if "is_success" in info else reward > 0
+                    success[i] = reward > 0
                     running[i] = not (terminated or truncated)
 
         for _ in range(self.episode_steps):

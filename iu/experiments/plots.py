@@ -126,12 +126,23 @@ def load_run_data(run_dir: str | Path) -> RunData:
         steps=int(config["steps"]),
         task_names=list(config["task_names"]),
         intentional=int(config["intentional_index"]),
-        step=np.array([r["step"] for r in rows], dtype=np.int64),
+        step=_nominal_steps(np.array([r["step"] for r in rows], dtype=np.int64), config),
         reward=reward,
         success=success,
         scale=scale,
         env=config.get("env") is not None,
     )
+
+
+def _nominal_steps(steps: np.ndarray, config: dict) -> np.ndarray:
+    """The steps an --env run's evaluations stand for: the multiple of eval_every each followed
+    (its episodes may end past it), the last one the budget; so that seeds line up. The
+    playroom's evaluations are at those steps already."""
+    every, budget = config.get("eval_every"), config.get("steps")
+    if config.get("env") is None or not isinstance(every, int) or not isinstance(budget, int) or every < 1:
+        return steps
+    nominal = (steps // every) * every
+    return np.where(steps >= budget, budget, nominal)
 
 
 def load_sweep(sweep_dir: str | Path) -> list[RunData]:

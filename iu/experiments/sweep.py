@@ -131,6 +131,14 @@ class SweepConfig:
         experiment = presets.get(self.experiment)
         if self.env is not None:
             heads = list(self.heads or ["all"])
+            intentional = self.intentional
+            if intentional is None:  # the env's first head, followed in every subset
+                from iu.experiments.train import make_env_factory
+
+                env = make_env_factory(self._env_run("all"))()
+                intentional = env.env_heads[0]
+                env.close()
+            self = dataclasses.replace(self, intentional=intentional)
             counts = [self._env_run(subset).resolved().tasks for subset in heads]
             if len(set(counts)) != len(counts):
                 raise ValueError(f"--heads subsets must differ in size (a run folder is named by its head count): "
@@ -151,8 +159,9 @@ class SweepConfig:
         experiment = presets.get(self.experiment)  # ValueError listing the presets
         if _not_int(self.seeds) or self.seeds < 1:
             raise ValueError(f"seeds must be a positive number of seeds, got {self.seeds!r}")
-        if self.env is None and any(getattr(self, n) is not None for n in ("env_kwargs", "rewards", "heads")):
-            raise ValueError("--env-kwargs, --rewards and --heads go with --env")
+        if self.env is None and any(getattr(self, n) is not None for n in ("env_kwargs", "rewards", "heads",
+                                                                           "intentional")):
+            raise ValueError("--env-kwargs, --rewards, --heads and --intentional go with --env")
         if self.env is not None and self.heads is not None and not self.heads:
             raise ValueError("--heads must name at least one head subset")
         if self.env is not None and self.tasks is not None and (self.heads is None or len(self.tasks) != len(self.heads)):

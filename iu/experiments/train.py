@@ -84,12 +84,6 @@ class TrainConfig:
         """ValueError naming the first bad field; `episode_steps`: the environment's time limit."""
         experiment = presets.get(self.experiment)
         if self.env is not None:
-            for name in ("task_list", "scale"):
-                if getattr(self, name) is not None:
-                    raise ValueError(f"--{name.replace('_', '-')} is a playroom option; it does not apply with --env")
-        elif self.env_kwargs is not None or self.rewards is not None or self.heads is not None:
-            raise ValueError("--env-kwargs, --rewards and --heads go with --env")
-        if self.env is not None:
             pass
         elif self.task_list is not None:
             if self.tasks != len(self.stream()):
@@ -122,19 +116,29 @@ class TrainConfig:
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
         for name in ("intentional", "out", "task_list", "env", "rewards", "heads"):  # given but empty: no silent default
-            if getattr(self, name) is not None and not str(getattr(self, name)).strip():
+            if getattr(self, name) is not None and not str(getattr(self, name)).strip(" ,;"):
                 raise ValueError(f"--{name.replace('_', '-')} must not be empty")
+        if self.env is not None:
+            for name in ("task_list", "scale"):
+                if getattr(self, name) is not None:
+                    raise ValueError(f"--{name.replace('_', '-')} is a playroom option; it does not apply with --env")
+        elif self.env_kwargs is not None or self.rewards is not None or self.heads is not None:
+            raise ValueError("--env-kwargs, --rewards and --heads go with --env")
         experiment = presets.get(self.experiment)
         agent = self.agent
-        if self.env is not None:
-            env = make_env_factory(self)()
-            tasks = len(env.task_names)
+        if self.env is not None or self.task_list is not None:
+            # The clipped targets' range is the env's own where the flags leave the default: an
+            # --env's reward_space (MO-Gymnasium's), a task list's counts (which can exceed 1).
+            first = self.intentional or (self.stream()[0] if self.env is None else None)
+            env = make_env_factory(dataclasses.replace(self, tasks=None, intentional=first,
+                                                       scale=self.scale or experiment.scale))()
             bounds = env.reward_bounds
+            tasks = len(env.task_names)
             env.close()
             default_bounds = (AgentConfig.reward_min, AgentConfig.reward_max)
             if bounds is not None and (agent.reward_min, agent.reward_max) == default_bounds:
-                # the clipped targets' range is the env's own (MO-Gymnasium's reward_space)
                 agent = dataclasses.replace(agent, reward_min=bounds[0], reward_max=bounds[1])
+        if self.env is not None:
             if self.tasks is not None and self.tasks != tasks:
                 raise ValueError(f"--tasks {self.tasks} disagrees with the {tasks} heads of --env {self.env}")
             intentional, scale = self.intentional, None
@@ -217,7 +221,8 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
         if render_mode is not None:
             kwargs = {**kwargs, "render_mode": render_mode}
         reward_fn = load_reward_function(config.rewards) if config.rewards is not None else None
-        heads = None if config.heads is None else [h.strip() for h in config.heads.split(",") if h.strip()]
+        heads = None if config.heads is None or config.heads.strip() == "all" else \
+            [h.strip() for h in config.heads.split(",") if h.strip()]
         make_gymnasium_env(config.env, kwargs).close()  # a bad id or kwargs: one error, here
 
         def make_vector_env() -> VectorRewardEnv:
@@ -409,10 +414,10 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         rewards = info["rewards"]
         if clip_range is not None and not (clip_range[0] <= rewards.min() and rewards.max() <= clip_range[1]):
             bad = rewards.min() if rewards.min() < clip_range[0] else rewards.max()
-            raise ValueError(f"a reward of {float(bad)!r} at step "
-                             f"{step + 1} is outside [reward_min, reward_max] = {list(clip_range)}, the range the "
-                             f"clipped TD targets assume: give this env's range with --reward-min and "
-                             f"--reward-max, or --target-clip false")
+            raise ValueError(f"a reward of {float(bad)!r} at step {step + 1} is outside [reward_min, reward_max] = "
+                             f"{list(clip_range)}, the range the clipped TD targets assume: train again in a new "
+                             f"--out (or delete {run_dir}) with this env's range as --reward-min and "
+                             f"--reward-max, or with --target-clip false")
         episode_t += 1
         step += 1
         # The time limit truncates; it is not a terminal state, so the target bootstraps (and no
@@ -438,7 +443,8 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         if eval_due and episode_t == 0:
             last_test = evaluate_log_checkpoint()
             eval_due = False
-        if step % PROGRESS_EVERY == 0 or step == config.steps:
+        # (Past the budget, only once the final evaluation is in: a sweep reads a run as done then.)
+        if (step % PROGRESS_EVERY == 0 and step < config.steps) or (step >= config.steps and episode_t == 0):
             write_json(run_dir / PROGRESS_NAME, {"step": step, "steps": config.steps,
                                                  "test_reward": None if last_test != last_test else last_test})
         if bar is not None:

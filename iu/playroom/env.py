@@ -127,6 +127,12 @@ class PlayroomEnv(gymnasium.Env):
         raise ValueError(f"intentional must be a task index or task text, got {intentional!r}")
 
     @property
+    def reward_bounds(self) -> tuple[float, float]:
+        """The smallest and largest reward any of the env's tasks can give (a count task's can
+        exceed 1)."""
+        return 0.0, float(max(1, self.compiled.max_value))
+
+    @property
     def episode_steps(self) -> int:
         """An episode's length in control steps: the time limit (the playroom never terminates)."""
         return self.config.episode_steps

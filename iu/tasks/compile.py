@@ -248,4 +248,5 @@ def compile_suite(
     compiled.eps_far = params["eps_far"]
     compiled.properties = props
     compiled.source = source
+    compiled.max_value = max_value  # the largest reward any of the tasks can give
     return compiled
