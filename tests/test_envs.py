@@ -345,3 +345,19 @@ def test_a_video_and_the_scripted_level_of_an_env_run(tmp_path, capsys):
     assert "--scripted is the playroom's pusher" in capsys.readouterr().err
     assert main(["video", str(out), "--task", "goal3", "--strip"]) == 2
     assert "--strip draws the playroom's object trajectories" in capsys.readouterr().err
+
+
+def test_an_env_run_resumes_exactly(tmp_path):
+    """Checkpoints at episode ends that terminations move: a resumed --env run equals an
+    uninterrupted one (metrics, losses, evaluation steps)."""
+    def config(out, steps):
+        return TrainConfig(env=POINT, env_kwargs='{"terminate_on": 2, "dict_obs": true}', steps=steps,
+                           eval_every=300, eval_episodes=2, eval_episodes_intentional=2, threads=1, out=str(out),
+                           agent=agent_config(**SMALL))
+
+    whole = read_metrics(train(config(tmp_path / "whole", 900), progress=False))
+    train(config(tmp_path / "split", 600), progress=False)  # a multiple of eval_every, as a sweep extends
+    resumed = read_metrics(train(config(tmp_path / "split", 900), resume=True, progress=False))
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]  # noqa: E731
+    assert strip(resumed) == strip(whole)
+    assert [r["step"] for r in whole][0] == 0 and whole[-1]["step"] >= 900
