@@ -84,8 +84,8 @@ class AgentConfig:
     named preset, such as the paper's."""
 
     preset: str = "default"
-    """The named agent these values start from (AGENT_PRESETS): "default", the agent that
-    learns the hard tasks (docs/learning.md), or "paper", the SPEC's / Lillicrap's agent; flags
+    """The named agent these values start from (AGENT_PRESETS): "default", the learning study's
+    winner on fig3-left (docs/learning.md), or "paper", the SPEC's / Lillicrap's agent; flags
     given beside it override its values, and config.json records both."""
 
     actor_hidden: int = 200

@@ -99,9 +99,9 @@ def add_agent_flags(parser: argparse.ArgumentParser | argparse._ArgumentGroup, *
     from iu.agent.config import AGENT_PRESETS, AgentConfig
 
     parser.add_argument("--agent", dest="agent_preset", choices=list(AGENT_PRESETS), default=None,
-                        help="the named agent that the flags below start from: default (the agent that "
-                        "learns the hard tasks, docs/learning.md) or paper (exactly the SPEC's agent, "
-                        "Lillicrap et al. 2016); the defaults shown are the default agent's")
+                        help="the named agent that the flags below start from: default (the learning "
+                        "study's winner on fig3-left, docs/learning.md) or paper (exactly the SPEC's "
+                        "agent, Lillicrap et al. 2016); the defaults shown are the default agent's")
     return add_dataclass_flags(parser, AgentConfig, skip=("preset", *skip))
 
 
