@@ -213,17 +213,7 @@ class VectorRewardEnv:
         return len(self._reward_vector(obs, action, next_obs, reward, info))
 
     def _head_index(self, head: int | str, names: list[str]) -> int:
-        """The index in `names` of a head given by name or index."""
-        if isinstance(head, str) and head.strip().lstrip("-").isdigit():
-            head = int(head)
-        if isinstance(head, int) and not isinstance(head, bool):
-            if not 0 <= head < len(names):
-                raise ValueError(f"head {head}: {_env_name(self.env)} has heads 0..{len(names) - 1} "
-                                 f"({', '.join(names)})")
-            return head
-        if isinstance(head, str) and head.strip() in names:
-            return names.index(head.strip())
-        raise ValueError(f"{head!r} is not a head of {_env_name(self.env)}: {', '.join(names)}")
+        return head_index(head, names, _env_name(self.env))
 
     # ---- observations ---------------------------------------------------------------------
     def _obs_parts(self, space) -> list:
@@ -241,6 +231,19 @@ class VectorRewardEnv:
 
     def __repr__(self) -> str:
         return f"VectorRewardEnv({_env_name(self.env)}, heads={self.task_names})"
+
+
+def head_index(head: int | str, names: list[str], owner: str) -> int:
+    """The index in `names` (the heads of `owner`, for messages) of a head given by name or index."""
+    if isinstance(head, str) and head.strip().lstrip("-").isdigit():
+        head = int(head)
+    if isinstance(head, int) and not isinstance(head, bool):
+        if not 0 <= head < len(names):
+            raise ValueError(f"head {head}: {owner} has heads 0..{len(names) - 1} ({', '.join(names)})")
+        return head
+    if isinstance(head, str) and head.strip() in names:
+        return names.index(head.strip())
+    raise ValueError(f"{head!r} is not a head of {owner}: {', '.join(names)}")
 
 
 def _dict_keys(space) -> list[str]:

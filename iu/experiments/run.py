@@ -29,11 +29,9 @@ class LoadedRun:
         """The head whose task is `task` (any spelling that parses to the same task); for an --env
         run, the head of that name or index."""
         if self.config.env is not None:
-            if task in self.task_names:
-                return self.task_names.index(task)
-            if task.strip().isdigit() and int(task) < len(self.task_names):
-                return int(task)
-            raise ValueError(f"{task!r} is not a head of this run: {', '.join(self.task_names)}")
+            from iu.envs.vector import head_index
+
+            return head_index(task, self.task_names, "this run")
         from iu.tasks import find_task
 
         return find_task(self.task_names, task)

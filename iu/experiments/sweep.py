@@ -167,9 +167,7 @@ class SweepConfig:
         if self.env is not None and self.tasks is not None and (self.heads is None or len(self.tasks) != len(self.heads)):
             # (a resolved env sweep holds its subsets' head counts in tasks)
             raise ValueError("--tasks counts the playroom's streams; with --env give head subsets with --heads")
-        if self.env is not None:
-            pass
-        elif self.tasks is not None:
+        if self.env is None and self.tasks is not None:
             if not self.tasks:
                 raise ValueError("tasks must name at least one task count")
             for count in self.tasks:

@@ -83,12 +83,10 @@ class TrainConfig:
     def validate(self, episode_steps: int) -> None:
         """ValueError naming the first bad field; `episode_steps`: the environment's time limit."""
         experiment = presets.get(self.experiment)
-        if self.env is not None:
-            pass
-        elif self.task_list is not None:
+        if self.env is None and self.task_list is not None:
             if self.tasks != len(self.stream()):
                 raise ValueError(f"--tasks {self.tasks} disagrees with the {len(self.stream())} tasks of --task-list")
-        elif self.tasks is not None and self.tasks not in experiment.streams:
+        elif self.env is None and self.tasks is not None and self.tasks not in experiment.streams:
             raise ValueError(
                 f"experiment {self.experiment!r} compares {experiment.task_counts} tasks, not {self.tasks}"
             )
@@ -223,8 +221,6 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
         reward_fn = load_reward_function(config.rewards) if config.rewards is not None else None
         heads = None if config.heads is None or config.heads.strip() == "all" else \
             [h.strip() for h in config.heads.split(",") if h.strip()]
-        make_gymnasium_env(config.env, kwargs).close()  # a bad id or kwargs: one error, here
-
         def make_vector_env() -> VectorRewardEnv:
             return VectorRewardEnv(make_gymnasium_env(config.env, kwargs), rewards=reward_fn,
                                    intentional=config.intentional, heads=heads)
