@@ -9,10 +9,13 @@ set -euo pipefail
 variant=${1:?usage: scripts/learning_study.sh VARIANT TASKS SEED STEPS}
 tasks=${2:?tasks}; seed=${3:?seed}; steps=${4:?steps}; experiment=${5:-fig3-left}
 # Every variant is the paper agent with the changes its name lists; td3hp-n5-clip-obsnorm has the
-# values of the default agent (iu.agent.config.AGENT_PRESETS).
+# values of the default agent (iu.agent.config.AGENT_PRESETS); default-SCHEDULE is the default agent
+# following the behaviour schedule SCHEDULE instead of the fixed intentional head.
 td3hp="--tau 0.005 --critic-l2 0 --actor-lr 0.001 --critic-lr 0.001"
 case "$variant" in
   default)               flags="--agent default" ;;
+  default-random-episode|default-switch-on-success|default-uniform|default-adaptive)
+                         flags="--agent default --schedule ${variant#default-}" ;;
   paper)                 flags="--agent paper" ;;
   td3hp)                 flags="--agent paper $td3hp" ;;
   td3hp-n5-clip)         flags="--agent paper $td3hp --n-step 5 --target-clip true" ;;

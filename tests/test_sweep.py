@@ -341,6 +341,56 @@ class _NoBoard:
             pass
 
 
+class _RecordingBoard:
+    """Stands in for the Ray progress actor, keeping every report."""
+
+    def __init__(self) -> None:
+        self.reports: list[tuple[str, int]] = []
+        board = self
+
+        class report:  # noqa: N801 - mimics `board.report.remote(...)`
+            @staticmethod
+            def remote(name: str, step: int) -> None:
+                board.reports.append((name, step))
+
+        self.report = report
+
+
+def test_ray_task_reports_its_steps_while_it_trains(tmp_path: Path, monkeypatch) -> None:
+    """Under Ray the driver cannot read the node's run folder: the task reports the run's step
+    to the board while it trains, and the driver's bar counts those steps, so the bar moves
+    before the run ends."""
+    import threading
+    import time
+
+    monkeypatch.setattr(sweep_module, "POLL_S", 0.02)
+    halfway, go_on = threading.Event(), threading.Event()
+
+    def slow_train(config, *, resume=False, progress=True):
+        run_dir = Path(config.out)
+        run_dir.mkdir(parents=True, exist_ok=True)
+        (run_dir / "progress.json").write_text(json.dumps({"step": 200, "steps": config.steps}))
+        halfway.set()
+        go_on.wait(10)
+        return fake_train(config, resume=resume, progress=progress)
+
+    (remote,) = plan(small(tmp_path / "node", seeds=1, tasks=[6]))
+    board = _RecordingBoard()
+    task = threading.Thread(target=sweep_module._ray_task, args=(remote, 0, slow_train, board))
+    task.start()
+    assert halfway.wait(10)
+    deadline = time.monotonic() + 10
+    while ("k6-fixed-s0", 200) not in board.reports and time.monotonic() < deadline:
+        time.sleep(0.01)
+    go_on.set()
+    task.join(10)
+    assert ("k6-fixed-s0", 200) in board.reports  # reported while the run was at step 200
+
+    display = sweep_module._Display([remote], enabled=False)
+    display.extra.update({"k6-fixed-s0": 200})  # what _run_ray takes from the board's snapshot
+    assert display.done_steps() == 200
+
+
 def test_ray_task_returns_the_small_files_for_the_driver(tmp_path: Path) -> None:
     """A cluster without a shared disk: the task's folder is on the node, the driver writes the
     files it returns into its own sweep folder (the checkpoint stays on the node)."""
