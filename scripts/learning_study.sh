@@ -1,37 +1,44 @@
 #!/usr/bin/env bash
-# One run of the learning study (docs/learning.md): a named agent variant on fig3-left, one seed,
-# with the study's fixed protocol (evaluated every 10k steps, 50 test episodes of the intentional
-# head, 10 of every other head, one torch thread). A run folder that exists is resumed.
+# One run of the learning study (docs/learning.md): a named agent variant on fig3-left (or another
+# experiment), one seed, with the study's fixed protocol (evaluated every 10k steps, 50 test
+# episodes of the intentional head, 10 of every other head, float32, one torch thread). A run
+# folder that exists is resumed.
 #   scripts/learning_study.sh VARIANT TASKS SEED STEPS [EXPERIMENT]   e.g. td3hp-n5-clip 18 0 100000
-# Runs go to sweeps/learning/<variant>-k<tasks>-s<seed> (another experiment than fig3-left:
-# <variant>-<experiment>-k<tasks>-s<seed>); scripts/learning_table.py tabulates them.
+# The default agent's runs (variant default, or default-SCHEDULE: following that behaviour schedule)
+# go where `iu sweep --experiment EXPERIMENT --precision float32 --out sweeps/default/EXPERIMENT`
+# puts the same runs, sweeps/default/<experiment>/k<tasks>-<schedule>-s<seed>, so either command
+# continues them; the other variants' to sweeps/learning/<variant>-k<tasks>-s<seed> (another
+# experiment than fig3-left: <variant>-<experiment>-k<tasks>-s<seed>). scripts/learning_table.py
+# tabulates both.
 set -euo pipefail
-variant=${1:?usage: scripts/learning_study.sh VARIANT TASKS SEED STEPS}
+variant=${1:?usage: scripts/learning_study.sh VARIANT TASKS SEED STEPS [EXPERIMENT]}
 tasks=${2:?tasks}; seed=${3:?seed}; steps=${4:?steps}; experiment=${5:-fig3-left}
-# Every variant is the paper agent with the changes its name lists; td3hp-n5-clip-obsnorm has the
-# values of the default agent (iu.agent.config.AGENT_PRESETS); default-SCHEDULE is the default agent
-# following the behaviour schedule SCHEDULE instead of the fixed intentional head.
+# Every other variant is the paper agent with the changes its name lists.
 td3hp="--tau 0.005 --critic-l2 0 --actor-lr 0.001 --critic-lr 0.001"
+schedule=fixed
 case "$variant" in
   default)               flags="--agent default" ;;
   default-random-episode|default-switch-on-success|default-uniform|default-adaptive)
-                         flags="--agent default --schedule ${variant#default-}" ;;
+                         schedule=${variant#default-}; flags="--agent default --schedule $schedule" ;;
   paper)                 flags="--agent paper" ;;
   td3hp)                 flags="--agent paper $td3hp" ;;
   td3hp-n5-clip)         flags="--agent paper $td3hp --n-step 5 --target-clip true" ;;
   td3hp-obsnorm)         flags="--agent paper $td3hp --obs-norm true" ;;
-  td3hp-n5-clip-obsnorm) flags="--agent paper $td3hp --n-step 5 --target-clip true --obs-norm true" ;;
   td3hp-b256)            flags="--agent paper $td3hp --batch-size 256" ;;
   td3hp-td3)             flags="--agent paper $td3hp --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   *) echo "learning_study.sh: unknown variant $variant" >&2; exit 2 ;;
 esac
 root="$(cd "$(dirname "$0")/.." && pwd)"
-name="$variant"; [ "$experiment" = fig3-left ] || name="$variant-$experiment"
-out="sweeps/learning/$name-k$tasks-s$seed"
+case "$variant" in
+  default*) out="sweeps/default/$experiment/k$tasks-$schedule-s$seed" ;;
+  *) name="$variant"; [ "$experiment" = fig3-left ] || name="$variant-$experiment"
+     out="sweeps/learning/$name-k$tasks-s$seed" ;;
+esac
 export OMP_NUM_THREADS=1
 if [ -f "$out/checkpoint.pt" ]; then
   exec "$root/.venv/bin/iu" train --resume "$out" --steps "$steps" --threads 1
 fi
 # shellcheck disable=SC2086
 exec "$root/.venv/bin/iu" train --experiment "$experiment" --tasks "$tasks" --seed "$seed" --steps "$steps" \
-  --eval-every 10000 --eval-episodes 10 --eval-episodes-intentional 50 --threads 1 $flags --out "$out"
+  --eval-every 10000 --eval-episodes 10 --eval-episodes-intentional 50 --precision float32 --threads 1 \
+  $flags --out "$out"

@@ -2,8 +2,8 @@
 """The learning study's table (docs/learning.md): one row per variant and task count, over seeds.
 
 Run folders are named `<variant>-k<tasks>-s<seed>` (or, inside an `iu sweep` folder,
-`k<tasks>-<schedule>-s<seed>`, whose variant is its agent's preset, "paper" or "default", where
-the run used it unchanged, else the sweep folder's name); the runs of one variant and task count
+`k<tasks>-<schedule>-s<seed>`, whose variant is the preset its agent's values are, "paper" or
+"default", else the sweep folder's name); the runs of one variant and task count
 are its seeds. Per row, at a common budget (`--at`, default the largest step every run of the row
 reached): the intentional task's test reward as the mean of each run's last three evaluations
 up to the budget (mean over seeds, min-max), its fraction of the scripted pusher's level, the
@@ -45,16 +45,21 @@ def load(run: Path) -> dict:
 
 
 def _preset_of(agent: dict) -> str | None:
-    """The preset a run's agent is exactly (its name: "paper", "default"), or None if any learning
-    field differs from its preset's (how it computes, its precision, device and learner, aside)."""
+    """The preset whose values a run's agent has ("paper", "default"), or None if every preset
+    differs from it in some learning field (how it computes, its precision, device and learner,
+    aside). Values decide, not the recorded preset: the paper preset with every field changed to
+    the default agent's is the default agent."""
     import dataclasses
 
-    from iu.agent.config import agent_config, stored_agent_config
+    from iu.agent.config import AGENT_PRESETS, agent_config, stored_agent_config
 
     stored = dataclasses.asdict(stored_agent_config(agent))
-    preset = dataclasses.asdict(agent_config(stored["preset"]))
-    free = {"precision", "device", "learner"}
-    return stored["preset"] if all(stored[k] == v for k, v in preset.items() if k not in free) else None
+    free = {"precision", "device", "learner", "preset"}
+    for name in [stored["preset"], *(n for n in AGENT_PRESETS if n != stored["preset"])]:
+        preset = dataclasses.asdict(agent_config(name))
+        if all(stored[k] == v for k, v in preset.items() if k not in free):
+            return name
+    return None
 
 
 def summarise(runs: list[dict], at: int | None) -> dict:

@@ -2,7 +2,7 @@
 """How often the behaviour reached each task's reward: the replay buffer in a run's checkpoint.
 
     .venv/bin/python scripts/replay_rewards.py sweeps/fig3-left/k*-s0          # a table, stdout
-    .venv/bin/python scripts/replay_rewards.py sweeps/fig3-left/* --out results/fig3-left/replay-rewards.md
+    .venv/bin/python scripts/replay_rewards.py sweeps/fig3-left/* --out results/paper/fig3-left/replay-rewards.md
 
 For every run folder with a checkpoint (saved with its replay, `save_replay`): the share of
 stored transitions whose reward for the intentional task is positive, over the whole buffer and

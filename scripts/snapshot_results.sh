@@ -1,15 +1,20 @@
 #!/usr/bin/env bash
 # Copy a sweep's small files (config.json, metrics.jsonl, sweep.json; no checkpoints) into
-# results/<name>/, redraw its figures there, and tabulate from the checkpoints' replay how often
+# results/ at the sweep's path under sweeps/ (sweeps/default/fig3-left -> results/default/fig3-left;
+# a sweep elsewhere -> results/<its name>), redraw its figures there, and tabulate from the checkpoints' replay how often
 # each task was rewarded (replay-rewards.md): what docs/results.md reports and git keeps.
 # Extra run folders (from another sweep) are copied in beside the sweep's own runs, e.g. the
 # fixed-schedule 43-task run of fig5-left into the schedule comparison.
-#   scripts/snapshot_results.sh sweeps/fig3-left
-#   scripts/snapshot_results.sh sweeps/fig5-schedules sweeps/fig5-left/k43-fixed-s0
+#   scripts/snapshot_results.sh sweeps/default/fig3-left
+#   scripts/snapshot_results.sh sweeps/paper/fig5-schedules sweeps/paper/fig5-left/k43-fixed-s0
 set -euo pipefail
 sweep=${1:?usage: scripts/snapshot_results.sh SWEEP_DIR [EXTRA_RUN_DIR...]}
 shift
-dest=results/$(basename "$sweep")
+sweep=${sweep%/}
+case "$sweep" in
+  sweeps/*) dest=results/${sweep#sweeps/} ;;
+  *)        dest=results/$(basename "$sweep") ;;
+esac
 mkdir -p "$dest"
 cp "$sweep/sweep.json" "$dest/" 2>/dev/null || true
 for run in "$sweep"/*/ "$@"; do

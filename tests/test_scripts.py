@@ -87,3 +87,21 @@ def test_learning_table_averages_the_last_three_evaluations_over_seeds(tmp_path:
     (tmp_path / "oddly" / "metrics.jsonl").write_text("")
     assert table([str(tmp_path / "oddly"), "--scripted", "1"]) == 2
     assert "<variant>-k<tasks>-s<seed>" in capsys.readouterr().err
+
+
+def test_learning_table_names_a_sweep_run_by_the_preset_its_values_are(tmp_path: Path) -> None:
+    """A run inside an `iu sweep` folder is labelled by the preset whose values its agent has,
+    whatever preset it recorded; an agent that no preset matches, by its sweep folder."""
+    import dataclasses
+
+    from iu.agent import agent_config
+
+    load = runpy.run_path(str(SCRIPTS / "learning_table.py"))["load"]
+    default = dataclasses.asdict(agent_config("default"))
+    as_paper = {**default, "preset": "paper"}  # the paper preset with every field set to the default agent's
+    for agent, variant in ((as_paper, "default"), (dataclasses.asdict(agent_config("paper")), "paper"),
+                           ({**as_paper, "tau": 0.02}, "mysweep")):
+        run = _study_run(tmp_path / variant / "mysweep" / "k2-fixed-s0", [0.0, 0.1], seed=0)
+        config = json.loads((run / "config.json").read_text())
+        (run / "config.json").write_text(json.dumps({**config, "agent": agent}))
+        assert load(run)["variant"] == variant

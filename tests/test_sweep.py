@@ -277,6 +277,18 @@ def test_a_run_written_before_agent_presets_continues_as_the_paper_agent(tmp_pat
     assert len(calls(tmp_path)) == 2
 
 
+def test_a_run_with_the_default_agents_values_under_another_preset_is_the_same_run(tmp_path: Path) -> None:
+    """The paper preset with every field set to the default agent's values trains the default
+    agent: the default agent's sweep continues such a run (the values decide, not the name)."""
+    import dataclasses
+
+    as_paper = dataclasses.replace(agent_config("default", warmup=100), preset="paper")
+    run_sweep(small(tmp_path, tasks=[1], seeds=1, agent=as_paper), progress=False, train_fn=fake_train)
+    run_sweep(small(tmp_path, tasks=[1], seeds=1, steps=800, agent=agent_config("default", warmup=100)),
+              progress=False, train_fn=fake_train)
+    assert [c["start"] for c in calls(tmp_path)] == [0, 400]
+
+
 def parser() -> tuple[argparse.ArgumentParser, argparse._SubParsersAction]:
     p = argparse.ArgumentParser(prog="iu")
     sub = p.add_subparsers(dest="command")

@@ -371,7 +371,12 @@ def _check_same_run(config: "TrainConfig") -> None:
             filled = _dc.asdict(stored_agent_config({"learner": "fast", **stored["agent"]}))
         except (TypeError, ValueError):
             filled = stored["agent"]  # unreadable: compared as it is, and so reported as different
-        stored = {**stored, "agent": json.loads(json.dumps(filled))}
+        filled = json.loads(json.dumps(filled))
+        asked = planned.get("agent")
+        if isinstance(filled, dict) and isinstance(asked, dict) and \
+                {**filled, "preset": None} == {**asked, "preset": None}:
+            filled["preset"] = asked.get("preset")  # the values decide; the preset is their name
+        stored = {**stored, "agent": filled}
     for key in sorted(set(planned) | set(stored)):
         if key in _FREE_FIELDS:
             continue
