@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Copy a sweep's small files (config.json, metrics.jsonl, sweep.json; no checkpoints) into
 # results/ at the sweep's path under sweeps/ (sweeps/default/fig3-left -> results/default/fig3-left;
-# a sweep elsewhere -> results/<its name>), redraw its figures there, and tabulate from the checkpoints' replay how often
-# each task was rewarded (replay-rewards.md): what docs/results.md reports and git keeps.
+# a sweep elsewhere -> results/<its name>), redraw its figures there, and tabulate from the
+# checkpoints' replay how often each task was rewarded (replay-rewards.md): what
+# docs/results.md reports and git keeps.
 # Extra run folders (from another sweep) are copied in beside the sweep's own runs, e.g. the
 # fixed-schedule 43-task run of fig5-left into the schedule comparison.
 #   scripts/snapshot_results.sh sweeps/default/fig3-left

@@ -344,15 +344,6 @@ def test_cli_main_exit_codes(tmp_path: Path, monkeypatch, capsys) -> None:
     assert [c["run"] for c in calls(tmp_path)] == ["k1-fixed-s0", "k6-fixed-s0", "k6-fixed-s0"]
 
 
-class _NoBoard:
-    """Stands in for the Ray progress actor."""
-
-    class report:  # noqa: N801 - mimics `board.report.remote(...)`
-        @staticmethod
-        def remote(name: str, step: int) -> None:
-            pass
-
-
 class _RecordingBoard:
     """Stands in for the Ray progress actor, keeping every report."""
 
@@ -409,7 +400,7 @@ def test_ray_task_returns_the_small_files_for_the_driver(tmp_path: Path) -> None
     import dataclasses
 
     (remote,) = plan(small(tmp_path / "node", seeds=1, tasks=[6]))
-    result = sweep_module._ray_task(remote, 0, fake_train, _NoBoard())
+    result = sweep_module._ray_task(remote, 0, fake_train, _RecordingBoard())
     assert set(result["files"]) == {"config.json", "metrics.jsonl", "progress.json"}
     local = dataclasses.replace(remote, out=str(tmp_path / "driver" / "k6-fixed-s0"))
     sweep_module.apply_result(local, result)
