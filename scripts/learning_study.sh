@@ -20,6 +20,8 @@ case "$variant" in
   default)               flags="--agent default" ;;
   default-random-episode|default-switch-on-success|default-uniform|default-adaptive)
                          schedule=${variant#default-}; flags="--agent default --schedule $schedule" ;;
+  default-rewarded)      flags="--agent default --rewarded-fraction 0.5" ;;
+  default-action-l2)     flags="--agent default --action-l2 1" ;;
   paper)                 flags="--agent paper" ;;
   td3hp)                 flags="--agent paper $td3hp" ;;
   td3hp-n5-clip)         flags="--agent paper $td3hp --n-step 5 --target-clip true" ;;
@@ -30,7 +32,8 @@ case "$variant" in
 esac
 root="$(cd "$(dirname "$0")/.." && pwd)"
 case "$variant" in
-  default*) out="sweeps/default/$experiment/k$tasks-$schedule-s$seed" ;;
+  default|default-random-episode|default-switch-on-success|default-uniform|default-adaptive)
+     out="sweeps/default/$experiment/k$tasks-$schedule-s$seed" ;;
   *) name="$variant"; [ "$experiment" = fig3-left ] || name="$variant-$experiment"
      out="sweeps/learning/$name-k$tasks-s$seed" ;;
 esac

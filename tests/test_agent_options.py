@@ -129,6 +129,78 @@ def test_a_replay_saved_without_the_last_column_is_read_with_it():
     np.testing.assert_array_equal(other._data[:, c[5]], state["data"][:, c[5]].numpy())
 
 
+# ---------------------------------------------------------------- the rewarded pool
+
+
+def _sparse_stream(buf, episodes=10, length=100, rewarded_at=(40, 41), k=3):
+    """Episodes whose transition t has obs (episode, t); task 0 is rewarded (1.0) at the steps
+    `rewarded_at` of every episode (2% of the stream), task 1 at every second step, task 2 never."""
+    for e in range(episodes):
+        for t in range(length):
+            r = np.array([1.0 if t in rewarded_at else 0.0, float(t % 2), 0.0][:k])
+            buf.add(np.r_[e, t, np.zeros(OBS - 2)], np.zeros(ACT), r, np.r_[e, t + 1, np.zeros(OBS - 2)],
+                    last=t == length - 1)
+
+
+def test_the_pool_holds_the_transitions_whose_return_reaches_a_rare_reward():
+    """With 5-step returns, task 0's pool is the rewarded steps and the 4 before each, within
+    the episode; task 1 (rewarded in half the transitions) is not rare, task 2 never rewarded."""
+    buf = ReplayBuffer(5000, OBS, ACT, 3, seed=0, n_step=5, rewarded_fraction=0.5, rare_share=0.05)
+    _sparse_stream(buf, rewarded_at=(40, 41, 0))  # step 0 too: its lead must not reach the previous episode
+    assert list(buf.rare_tasks()) == [0]
+    steps = sorted({int(buf._data[row, 1]) for row in buf.rewarded_pool()})
+    assert steps == [0, *range(36, 42)]  # 36: its return sums steps 36-40; not 96-99 (their episode ends)
+    assert len(buf.rewarded_pool()) == 10 * 7
+
+
+def test_a_rewarded_fraction_draws_that_share_of_the_batch_from_the_pool():
+    buf = ReplayBuffer(5000, OBS, ACT, 3, seed=0, n_step=1, rewarded_fraction=0.5)
+    _sparse_stream(buf)
+    rewards = torch.cat([buf.sample(64).rewards for _ in range(50)])
+    pooled = (rewards[:, 0] > 0).float().mean().item()
+    assert 0.5 <= pooled <= 0.53  # the pooled half, plus the uniform half's 2%
+    uniform = ReplayBuffer(5000, OBS, ACT, 3, seed=0, n_step=1)
+    _sparse_stream(uniform)
+    assert (torch.cat([uniform.sample(64).rewards for _ in range(50)])[:, 0] > 0).float().mean().item() < 0.05
+
+
+def test_without_a_rare_reward_or_a_fraction_sampling_is_uniform():
+    """An empty pool (no rare task rewarded) and a rewarded_fraction of 0 both sample exactly as
+    the uniform replay does."""
+    a = ReplayBuffer(5000, OBS, ACT, 3, seed=3, n_step=1)
+    b = ReplayBuffer(5000, OBS, ACT, 3, seed=3, n_step=1, rewarded_fraction=0.5)
+    for buf in (a, b):
+        _sparse_stream(buf, rewarded_at=())
+    assert len(b.rewarded_pool()) == 0
+    assert torch.equal(a.sample(32).obs, b.sample(32).obs)
+
+
+def test_the_pool_is_rebuilt_as_transitions_arrive_and_resumes_exactly():
+    buf = ReplayBuffer(5000, OBS, ACT, 3, seed=0, n_step=3, rewarded_fraction=0.25)
+    _sparse_stream(buf, episodes=3, rewarded_at=())
+    assert len(buf.rewarded_pool()) == 0
+    _sparse_stream(buf, episodes=5)  # 500 new transitions: not yet due for a rebuild
+    assert len(buf.rewarded_pool()) == 0
+    _sparse_stream(buf, episodes=5)
+    assert len(buf.rewarded_pool()) == 10 * 4
+    _sparse_stream(buf, episodes=2)
+    other = ReplayBuffer(5000, OBS, ACT, 3, seed=9, n_step=3, rewarded_fraction=0.25)
+    other.load_state_dict(buf.state_dict())
+    for _ in range(12):  # across the next rebuild
+        _sparse_stream(buf, episodes=1)
+        _sparse_stream(other, episodes=1)
+        x, y = buf.sample(64), other.sample(64)
+        assert torch.equal(x.obs, y.obs) and torch.equal(x.rewards, y.rewards)
+    assert buf.pool_stats() == other.pool_stats() and buf.pool_stats()["replay_rare_tasks"] == 1
+
+
+def test_replay_rejects_a_bad_rewarded_fraction():
+    with pytest.raises(ValueError, match="rewarded_fraction"):
+        ReplayBuffer(10, OBS, ACT, 3, rewarded_fraction=1.0)
+    with pytest.raises(ValueError, match="rare_share"):
+        ReplayBuffer(10, OBS, ACT, 3, rewarded_fraction=0.5, rare_share=0.0)
+
+
 def test_replay_rejects_a_bad_n_step():
     with pytest.raises(ValueError, match="n_step"):
         ReplayBuffer(10, OBS, ACT, 3, n_step=0)
@@ -155,11 +227,43 @@ def test_clipped_targets_stay_in_the_range_of_the_return():
     assert y.max().item() == 100.0 and y.min().item() == 0.0
 
 
+# ---------------------------------------------------------------- the action penalty
+
+
+def test_action_penalty_is_her_action_l2_and_its_gradient():
+    from iu.agent.losses import action_penalty, action_penalty_grad
+
+    mu = torch.randn(8, 3, ACT, generator=torch.Generator().manual_seed(0), requires_grad=True)  # (B, K, A)
+    written_out = 0.5 * sum((mu[j, i] ** 2).mean() for j in range(8) for i in range(3)) / 8
+    penalty = action_penalty(mu, 8, ACT, 0.5)
+    assert penalty.item() == pytest.approx(written_out.item(), rel=1e-6)
+    (grad,) = torch.autograd.grad(penalty, mu)
+    torch.testing.assert_close(action_penalty_grad(mu.detach(), 8, ACT, 0.5), grad)
+
+
+@pytest.mark.parametrize("learner", ["fast", "autograd"])
+def test_with_a_flat_critic_the_action_penalty_pulls_the_actions_to_zero(learner):
+    """A critic that ignores the action gives the actor no gradient: without the penalty its
+    actions stay as they are; with it they shrink (the saturated heads come back)."""
+    moved = {}
+    for l2 in (0.0, 1.0):
+        agent = make_learner(_small(action_l2=l2, learner=learner, actor_lr=1e-2, critic_lr=1e-30), OBS, ACT, 3, seed=0)
+        with torch.no_grad():
+            agent.state.critic.u.zero_()  # Q no longer depends on the action (and the critic stays put)
+            agent.state.actor.b4.fill_(2.0)  # every head near the saturated end, +1
+        obs = torch.randn(64, OBS, generator=torch.Generator().manual_seed(1))
+        before = np.abs(agent.act(obs.numpy(), 0)).mean()
+        for step in range(30):
+            agent.update(_batch(16, 3, seed=step))
+        moved[l2] = before - np.abs(agent.act(obs.numpy(), 0)).mean()
+    assert moved[0.0] == pytest.approx(0.0, abs=1e-6) and moved[1.0] > 0.1
+
+
 # ---------------------------------------------------------------- the learners agree
 
 
 @pytest.mark.parametrize("options", [{}, {"n_step": 3, "target_clip": True}, {"critic_form": "additive"},
-                                     {"obs_norm": True}])
+                                     {"obs_norm": True}, {"action_l2": 1.0}])
 @pytest.mark.parametrize("K", [1, 5])
 def test_fast_autograd_and_reference_learners_agree(options, K):
     """Same init, same batches: the fast path, the autograd learner and the per-head
@@ -340,7 +444,8 @@ def test_exploration_state_round_trips_and_reads_an_ou_only_state():
 
 @pytest.mark.parametrize("field,value", [("exploration", "levy"), ("epsilon", 1.5), ("gaussian_sigma", -1.0),
                                          ("learner", "jax"), ("target_noise", -0.1), ("actor_delay", 0),
-                                         ("reward_min", 2.0), ("target_clip", "yes")])
+                                         ("reward_min", 2.0), ("target_clip", "yes"),
+                                         ("rewarded_fraction", 1.0), ("rare_share", 0.0), ("action_l2", -1.0)])
 def test_bad_options_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         _small(**{field: value})

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from iu.agent import AgentConfig
+from iu.agent import AgentConfig, ReplayBuffer
 from iu.experiments.run import load_run, read_metrics
 from iu.experiments.train import TrainConfig, train
 
@@ -57,13 +57,15 @@ def test_same_seed_gives_bit_identical_metrics(tmp_path):
 
 
 LEARNING_OPTIONS = dict(n_step=3, target_clip=True, twin_critics=True, target_noise=0.2, actor_delay=2,
-                        exploration="gaussian", epsilon=0.1, obs_norm=True)
+                        exploration="gaussian", epsilon=0.1, obs_norm=True, rewarded_fraction=0.5, rare_share=0.2)
 
 
 @pytest.mark.parametrize("options", [{}, LEARNING_OPTIONS], ids=["default-agent", "learning-options"])
-def test_resume_equals_an_uninterrupted_run(tmp_path, options):
+def test_resume_equals_an_uninterrupted_run(tmp_path, monkeypatch, options):
     """Also with every learning option on (the autograd learner, its second critic and noise
-    generator, n-step sampling, the exploration's generators all come back from the checkpoint)."""
+    generator, n-step sampling, the exploration's generators, the rewarded pool all come back
+    from the checkpoint)."""
+    monkeypatch.setattr(ReplayBuffer, "POOL_REFRESH", 150)  # rebuilt on both sides of the split
     agent = AgentConfig(warmup=100, replay_size=5_000, **options)
     whole = read_metrics(train(tiny(tmp_path / "whole", agent=agent), progress=False))
     train(tiny(tmp_path / "split", steps=400, agent=agent), progress=False)
@@ -71,6 +73,8 @@ def test_resume_equals_an_uninterrupted_run(tmp_path, options):
     assert comparable(resumed) == comparable(whole)
     config = json.loads((tmp_path / "whole" / "config.json").read_text())
     assert config["agent"]["learner"] == ("autograd" if options else "fast")  # what "auto" resolved to
+    if options:  # the rewarded pool was in use: rows report it
+        assert all(0 < r["replay_pool_share"] < 1 for r in whole[1:]) and whole[-1]["replay_rare_tasks"] >= 1
 
 
 @pytest.mark.parametrize("crash_at", [0, 400])

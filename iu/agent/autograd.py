@@ -15,7 +15,7 @@ import torch
 
 from iu.agent.config import AgentConfig
 from iu.agent.learner import Learner, _adam, critic_adam_groups
-from iu.agent.losses import actor_loss, td_loss, td_target
+from iu.agent.losses import action_penalty, actor_loss, td_loss, td_target
 from iu.agent.networks import Critic
 from iu.agent.replay import Batch
 
@@ -103,7 +103,10 @@ class AutogradLearner(Learner):
         # Actor step (eq. 4) through the updated first critic; its parameters get no gradient.
         a_loss = None
         if s.num_updates % cfg.actor_delay == 0:
-            a_loss = actor_loss(s.critic(obs, s.actor(obs)))
+            actions = s.actor(obs)
+            a_loss = actor_loss(s.critic(obs, actions))
+            if cfg.action_l2 > 0:
+                a_loss = a_loss + action_penalty(actions, obs.shape[0], self.action_dim, cfg.action_l2)
             actor_params = list(s.actor.parameters())
             grads = torch.autograd.grad(a_loss, actor_params)
             for p, g in zip(actor_params, grads):

@@ -159,6 +159,23 @@ class AgentConfig:
     """Clip every TD target to the range of a discounted return, `[reward_min, reward_max] /
     (1 - gamma)` (HER's DDPG); it bounds the critics' overestimation."""
 
+    action_l2: float = 0.0
+    """Weight of HER's action penalty on the actor, `action_l2 (1/B) sum_j sum_i mean_d
+    mu_i(s_j)_d^2` added to eq. 4's loss (HER uses 1); 0 (default) is the paper's actor loss.
+    It keeps a head whose critic is still flat from driving the fist at full speed into a
+    wall, out of the blocks' reach."""
+
+    rewarded_fraction: float = 0.0
+    """Share of each minibatch drawn from the stored transitions that reach a rare task's reward
+    (its reward is positive there or within the next n_step - 1 steps of the same episode), the
+    rest uniformly from the whole replay; 0 (default) is the paper's uniform replay. It shows the
+    critics of sparse tasks their few rewarded transitions more often, at the price of a
+    sampling distribution that no longer matches the behaviour's."""
+
+    rare_share: float = 0.05
+    """With rewarded_fraction > 0: a task is rare while its reward is positive in fewer than this
+    share of the stored transitions (recomputed every 1000 stored transitions)."""
+
     reward_min: float = 0.0
     """The smallest per-step reward of any head (the playroom's tasks: 0), for `target_clip`."""
 
@@ -250,6 +267,9 @@ class AgentConfig:
         number("ou_sigma", 0.0, math.inf, False, True)
         number("gaussian_sigma", 0.0, math.inf, False, True)
         number("epsilon", 0.0, 1.0, False, False)
+        number("rewarded_fraction", 0.0, 1.0, False, True)
+        number("action_l2", 0.0, math.inf, False, True)
+        number("rare_share", 0.0, 1.0, True, False)
         number("target_noise", 0.0, math.inf, False, True)
         number("target_noise_clip", 0.0, math.inf, False, True)
         number("reward_min", -math.inf, math.inf, True, True)

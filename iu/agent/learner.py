@@ -13,7 +13,8 @@ import torch
 
 from iu.agent import kernels
 from iu.agent.config import AgentConfig, check_device, resolve_precision
-from iu.agent.losses import actor_loss, actor_loss_grad, return_bounds, td_loss, td_target
+from iu.agent.losses import (action_penalty, action_penalty_grad, actor_loss, actor_loss_grad, return_bounds,
+                             td_loss, td_target)
 from iu.agent.networks import Actor, Critic
 from iu.agent.normaliser import ObservationNormaliser
 from iu.agent.replay import Batch
@@ -326,6 +327,10 @@ class Learner:
         actions, actor_saved = s.actor.forward_train(obs, self._w3_shadow)
         q_pi, g_actions = s.critic.value_and_action_grad(obs, actions, self._actor_loss_grad(q))
         a_loss = actor_loss(q_pi)
+        if cfg.action_l2 > 0:
+            B = obs.shape[0]
+            a_loss = a_loss + action_penalty(actions, B, self.action_dim, cfg.action_l2)
+            g_actions = g_actions + action_penalty_grad(actions, B, self.action_dim, cfg.action_l2)
         self._actor_step.step(s.actor.backward(actor_saved, g_actions, lowp_grad=self._w3_shadow is not None))
         s.num_updates += 1
 

@@ -68,6 +68,20 @@ def actor_loss(q_at_own_actions: torch.Tensor) -> torch.Tensor:
     return -q_at_own_actions.sum(dim=1).mean()
 
 
+def action_penalty(actions: torch.Tensor, batch_size: int, action_dim: int, weight: float) -> torch.Tensor:
+    """`weight (1/B) sum_j sum_i (1/A) ||mu_i(s_j)||^2`, added to eq. 4's actor loss: HER's action
+    L2 (Andrychowicz et al. 2017, their weight 1). `actions`: every head's action for every row
+    of the batch, in any layout ((B, K, A) or head-major). Where a critic is flat in the action
+    it pulls the actor back from tanh's saturated ends (full speed into a wall), which the
+    critic's gradient alone no longer leaves."""
+    return actions.pow(2).sum() * (weight / (batch_size * action_dim))
+
+
+def action_penalty_grad(actions: torch.Tensor, batch_size: int, action_dim: int, weight: float) -> torch.Tensor:
+    """The gradient of `action_penalty` wrt `actions` (their layout)."""
+    return actions * (2.0 * weight / (batch_size * action_dim))
+
+
 def td_loss_grad(q: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """The gradient of `td_loss` wrt `q`, `-(2/B) delta = (2/B) (q - y)` (B, K) (eq. 3's step is
     along `delta_j^i grad_w Q_i`), for the learner's hand-written backward pass (the critic's C

@@ -13,7 +13,7 @@ import torch
 import torch.nn.functional as F
 
 from iu.agent.config import AgentConfig
-from iu.agent.losses import actor_loss, critic_loss, return_bounds
+from iu.agent.losses import action_penalty, actor_loss, critic_loss, return_bounds
 from iu.agent.networks import Actor, Critic
 from iu.agent.replay import Batch
 
@@ -72,7 +72,10 @@ class ReferenceLearner:
         c_loss.backward()
         self.critic_opt.step()
 
-        a_loss = actor_loss(critic_forward(self.critic, obs, actor_forward(self.actor, obs)))
+        actions = actor_forward(self.actor, obs)
+        a_loss = actor_loss(critic_forward(self.critic, obs, actions))
+        if cfg.action_l2 > 0:
+            a_loss = a_loss + action_penalty(actions, obs.shape[0], actions.shape[2], cfg.action_l2)
         self.actor_opt.zero_grad()
         a_loss.backward()
         self.actor_opt.step()

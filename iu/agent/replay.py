@@ -1,5 +1,6 @@
 """Uniform replay of `(s, a, r_vector, s', terminal)` (paper section 2), a preallocated ring,
-optionally sampled as n-step returns (D4PG, Barth-Maron et al. 2018)."""
+optionally sampled as n-step returns (D4PG, Barth-Maron et al. 2018) and with a share of each
+batch drawn from the transitions that reach a rare task's reward."""
 
 from __future__ import annotations
 
@@ -44,16 +45,32 @@ class ReplayBuffer:
     `steps` = n_j: n_j = n_step, or fewer where the episode ends first (the transition stored
     with `last`: a time limit, which still bootstraps, or a terminal, which does not) or where
     the newest stored transition is reached. A return never crosses an episode boundary.
+
+    With `rewarded_fraction` f > 0, round(f B) of a batch's B rows are drawn uniformly from the
+    *rewarded pool* instead: the transitions whose return (as sampled: up to n_step rewards of
+    the same episode) holds a positive reward of a rare task, a task rewarded in fewer than
+    `rare_share` of the stored transitions. The pool is rebuilt from the stored rewards every
+    `POOL_REFRESH` stored transitions; while it is empty every row is uniform.
     """
 
+    POOL_REFRESH = 1000
+
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, num_rewards: int,
-                 seed: int = 0, device: str | torch.device = "cpu", n_step: int = 1, gamma: float = 0.99):
+                 seed: int = 0, device: str | torch.device = "cpu", n_step: int = 1, gamma: float = 0.99,
+                 rewarded_fraction: float = 0.0, rare_share: float = 0.05):
         for name, v in (("capacity", capacity), ("obs_dim", obs_dim), ("action_dim", action_dim),
                         ("num_rewards", num_rewards), ("n_step", n_step)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"ReplayBuffer {name} must be a positive integer, got {v!r}")
         if not 0.0 <= gamma <= 1.0:
             raise ValueError(f"ReplayBuffer gamma must be in [0, 1], got {gamma!r}")
+        if not 0.0 <= rewarded_fraction < 1.0 or not 0.0 < rare_share <= 1.0:
+            raise ValueError(f"ReplayBuffer needs rewarded_fraction in [0, 1) and rare_share in (0, 1], "
+                             f"got {rewarded_fraction!r} and {rare_share!r}")
+        self.rewarded_fraction, self.rare_share = float(rewarded_fraction), float(rare_share)
+        self._pool: np.ndarray | None = None  # storage rows of the rewarded pool; None: to build
+        self._added_since_pool = 0
+        self._pool_size_at_build, self._rare_at_build = 0, 0  # what pool_stats reports
         self.capacity, self.obs_dim, self.action_dim, self.num_rewards = (
             int(capacity), int(obs_dim), int(action_dim), int(num_rewards))
         self.n_step, self.gamma = int(n_step), float(gamma)
@@ -87,6 +104,7 @@ class ReplayBuffer:
         self._data[self._pos] = row
         self._pos = (self._pos + 1) % self.capacity
         self._size = min(self._size + 1, self.capacity)
+        self._added_since_pool += 1
 
     def add_batch(self, obs, action, rewards, next_obs, terminal, last=None) -> None:
         """Store N transitions at once (arrays with a leading N axis), in order (`last` as in
@@ -109,12 +127,14 @@ class ReplayBuffer:
         self._data[idx] = rows
         self._pos = int((self._pos + n) % self.capacity)
         self._size = min(self._size + n, self.capacity)
+        self._added_since_pool += n
 
     def sample(self, batch_size: int) -> Batch:
-        """`batch_size` transitions drawn uniformly (with replacement) from the filled part."""
+        """`batch_size` transitions drawn uniformly (with replacement) from the filled part, or
+        partly from the rewarded pool (see the class)."""
         if self._size == 0:
             raise ValueError("cannot sample from an empty ReplayBuffer")
-        idx = self._rng.integers(0, self._size, size=batch_size)
+        idx = self._sample_rows(batch_size)
         if self.n_step > 1:
             return self._sample_n_step(idx)
         t = torch.from_numpy(self._data[idx])  # one gather, one tensor
@@ -122,6 +142,52 @@ class ReplayBuffer:
             t = t.to(self.device, non_blocking=True)
         obs, action, rewards, next_obs, terminal, _ = torch.split(t, self._widths, dim=1)
         return Batch(obs, action, rewards, next_obs, terminal[:, 0])
+
+    def _sample_rows(self, batch_size: int) -> np.ndarray:
+        if self.rewarded_fraction == 0.0:
+            return self._rng.integers(0, self._size, size=batch_size)
+        pool = self.rewarded_pool()
+        pooled = int(round(self.rewarded_fraction * batch_size)) if len(pool) else 0
+        uniform = self._rng.integers(0, self._size, size=batch_size - pooled)
+        if pooled == 0:
+            return uniform
+        return np.concatenate([uniform, pool[self._rng.integers(0, len(pool), size=pooled)]])
+
+    def rewarded_pool(self) -> np.ndarray:
+        """The storage rows of the rewarded pool (see the class), rebuilt when due."""
+        if self._pool is None or self._added_since_pool >= self.POOL_REFRESH:
+            self._pool = self._build_pool()
+            self._added_since_pool = 0
+        return self._pool
+
+    def pool_stats(self) -> dict[str, float]:
+        """The rewarded pool as last built: its share of the stored transitions and how many
+        tasks were rare (empty before the first build)."""
+        if self._pool is None or self._pool_size_at_build == 0:
+            return {}
+        return {"replay_pool_share": len(self._pool) / self._pool_size_at_build,
+                "replay_rare_tasks": self._rare_at_build}
+
+    def rare_tasks(self) -> np.ndarray:
+        """Indices of the tasks rewarded in some but fewer than `rare_share` of the stored
+        transitions (those that fill the rewarded pool)."""
+        share = (self._data[:self._size, self._cols[2]:self._cols[3]] > 0).mean(axis=0)
+        return np.flatnonzero((share > 0) & (share < self.rare_share))
+
+    def _build_pool(self) -> np.ndarray:
+        n, c = self._size, self._cols
+        rewarded = self._data[:n, c[2]:c[3]] > 0
+        rare = self.rare_tasks()
+        self._pool_size_at_build, self._rare_at_build = n, int(len(rare))
+        reach = rewarded[:, rare].any(axis=1)
+        if self.n_step > 1:  # a return reaches the rewards up to n_step - 1 steps on, in its episode
+            hit = reach
+            continues = self._data[:n, c[5]] == 0.0  # row i's episode goes on in its successor
+            continues[(self._pos - 1) % self.capacity if n == self.capacity else n - 1] = False  # newest
+            for _ in range(1, self.n_step):
+                ahead = np.roll(reach, -1) if n == self.capacity else np.append(reach[1:], False)
+                reach = hit | (continues & ahead)
+        return np.flatnonzero(reach)
 
     def _sample_n_step(self, idx: np.ndarray) -> Batch:
         """The n-step returns from the transitions at storage rows `idx` (see the class)."""
@@ -163,6 +229,9 @@ class ReplayBuffer:
             "pos": self._pos,
             "size": self._size,
             "rng": self._rng.bit_generator.state,
+            "pool": None if self._pool is None else torch.from_numpy(self._pool.astype(np.int64)),
+            "added_since_pool": self._added_since_pool,
+            "pool_built_at": [self._pool_size_at_build, self._rare_at_build],
         }
 
     @staticmethod
@@ -197,6 +266,10 @@ class ReplayBuffer:
         if self._size > size:  # rows past `size` are never sampled; clear only what was written
             self._data[size:self._size] = 0.0
         self._pos, self._size, self._rng = pos, size, rng
+        pool = state.get("pool")  # absent in a state written before the pool existed: rebuilt
+        self._pool = None if pool is None else np.asarray(pool, dtype=np.int64)
+        self._added_since_pool = int(state.get("added_since_pool", 0))
+        self._pool_size_at_build, self._rare_at_build = (int(x) for x in state.get("pool_built_at", (0, 0)))
 
     def _with_last_column(self, data: np.ndarray, pos: int) -> np.ndarray:
         """Rows of the layout without `last`, with it added: a transition ends its episode where

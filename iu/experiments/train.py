@@ -316,6 +316,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
     replay = ReplayBuffer(
         agent_cfg.replay_size, obs_dim, action_dim, num_heads, seed=config.seed, device=agent_cfg.device,
         n_step=agent_cfg.n_step, gamma=agent_cfg.gamma,
+        rewarded_fraction=agent_cfg.rewarded_fraction, rare_share=agent_cfg.rare_share,
     )
     noise = make_exploration(agent_cfg, action_dim, config.seed)
     schedule = make_schedule(config.schedule, num_heads, intentional, np.random.default_rng([config.seed, 8]))
@@ -371,6 +372,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
             "wall_s": round(wall, 3),
             "train_reward": train_reward_sum / train_steps if train_steps else None,
             **{k: float(v) / loss_counts[k] for k, v in losses.items()},
+            **replay.pool_stats(),
             **result.as_dict(),
         }
         metrics_rows.append(row)
