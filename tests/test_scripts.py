@@ -105,3 +105,38 @@ def test_learning_table_names_a_sweep_run_by_the_preset_its_values_are(tmp_path:
         config = json.loads((run / "config.json").read_text())
         (run / "config.json").write_text(json.dumps({**config, "agent": agent}))
         assert load(run)["variant"] == variant
+
+
+def test_behaviour_probe_measures_where_the_fist_goes(tmp_path: Path, monkeypatch, capsys) -> None:
+    """A behaviour pinned at full speed to the north-east (no noise) spends its episode against
+    the outer wall, out of every block's reach; one that stands still moves no block and stays
+    where it started, in or out of reach for a whole episode."""
+    import iu.experiments.run as run_module
+    from iu.agent import AgentConfig
+    from iu.experiments.train import TrainConfig, train
+
+    run = train(TrainConfig(experiment="fig5-left", tasks=7, steps=200, eval_every=200, eval_episodes=1,
+                            eval_episodes_intentional=1, threads=1, out=str(tmp_path / "k7-fixed-s0"),
+                            agent=AgentConfig(warmup=100, replay_size=1000, ou_sigma=0.0)), progress=False)
+    probe = runpy.run_path(str(SCRIPTS / "behaviour_probe.py"))
+    real_load = run_module.load_run
+    for speed in (1.0, 0.0):
+        def load_pinned(path, speed=speed):
+            loaded = real_load(path)
+            loaded.learner.act = lambda obs, head: np.full((len(obs), 2), speed, np.float32)
+            return loaded
+
+        monkeypatch.setattr(run_module, "load_run", load_pinned)
+        (row,) = probe["probe"](run, ["fixed"], episodes=2)
+        assert row["fist out of reach"] >= 0.8 if speed else row["fist out of reach"] in (0.0, 0.5, 1.0)
+        assert set(row) == {"schedule", "fist out of reach", "blocks moved per episode", "intentional",
+                            "near(block, block)", "near(block, pad)"}
+        if speed == 0.0:
+            assert row["blocks moved per episode"] == 0.0
+    monkeypatch.setattr(run_module, "load_run", real_load)
+    out = tmp_path / "probe.md"
+    assert probe["main"]([str(run), "--schedules", "fixed", "uniform", "--episodes", "1", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| uniform |" in printed and out.read_text() == printed
+    assert probe["main"]([str(tmp_path / "missing")]) == 2
+    assert "behaviour_probe:" in capsys.readouterr().err

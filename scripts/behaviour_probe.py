@@ -1,0 +1,115 @@
+#!/usr/bin/env python
+"""How well each behaviour schedule explores, with one trained run's heads.
+
+    .venv/bin/python scripts/behaviour_probe.py sweeps/default/fig5-left/k43-fixed-s0
+    .venv/bin/python scripts/behaviour_probe.py RUN_DIR --schedules fixed uniform --episodes 20 --out probe.md
+
+Loads the run's checkpoint and acts as the training loop does (the followed head's greedy
+action plus the run's exploration noise, the head chosen by each `--schedules` entry) for
+`--episodes` fresh scenes per schedule, without learning. Per schedule: the share of steps with
+the fist out of the blocks' reach (between the outer wall and the farthest a block can
+be, where it touches none), the blocks moved per episode (by more than 2 cm), and the share of steps rewarded for the
+intentional task and for the pairwise near(block, block) and one-block pad tasks that the run
+has. A behaviour that keeps the fist out of reach writes nothing to the replay for the
+block tasks to learn from. Reads the checkpoint only; writes nothing but `--out`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def probe(run_dir: Path, schedules: list[str], episodes: int, seed: int = 30_000) -> list[dict]:
+    """One row per schedule (see the module's docstring)."""
+    import torch
+
+    from iu.agent.behaviour import make_exploration, make_schedule
+    from iu.experiments.run import load_run
+
+    torch.set_num_threads(1)
+    run = load_run(run_dir)
+    if run.config.env is not None:
+        raise ValueError(f"{run_dir}: behaviour_probe reads playroom runs only (this one trained on --env)")
+    env = run.make_env()
+    scene, config = env.unwrapped, env.unwrapped.config
+    # The farthest a fist centre can be from the centre and still touch a block: a block pushed
+    # against the border, plus the fist's radius. Past it (to the outer wall) it touches none.
+    reach = config.block_limit + max(b.half for b in config.blocks) + config.fist_radius
+    names, K = run.task_names, len(run.task_names)
+    blocks = [n for n in scene.positions() if n not in ("fist", "pad")]
+    groups = {
+        "intentional": [run.intentional_index],
+        "near(block, block)": [i for i, n in enumerate(names)
+                               if any(n == f"near({a}, {b})" for a in blocks for b in blocks if a != b)],
+        "near(block, pad)": [i for i, n in enumerate(names) if any(n == f"near({a}, pad)" for a in blocks)],
+    }
+    rows = []
+    for name in schedules:
+        noise = make_exploration(run.config.agent, env.action_space.shape[0], 0)
+        schedule = make_schedule(name, K, run.intentional_index, np.random.default_rng(0))
+        out_of_reach, moved, rewards = [], [], []
+        for episode in range(episodes):
+            obs, _ = env.reset(seed=seed + episode)
+            noise.reset()
+            head = schedule.start_episode(obs, run.learner)
+            start = scene.positions()
+            for _ in range(env.episode_steps):
+                obs, _, terminated, truncated, info = env.step(noise(run.learner.act(obs[None], head)[0]))
+                head = schedule.step(info["rewards"])
+                rewards.append(info["rewards"] > 0)
+                fist = scene.positions()["fist"]
+                out_of_reach.append(max(abs(fist[0]), abs(fist[1])) > reach)
+                if terminated or truncated:
+                    break
+            end = scene.positions()
+            moved.append(sum(np.linalg.norm(end[b][:2] - start[b][:2]) > 0.02 for b in blocks))
+        rewarded = np.array(rewards)
+        rows.append({"schedule": name, "fist out of reach": float(np.mean(out_of_reach)),
+                     "blocks moved per episode": float(np.mean(moved)),
+                     **{g: float(rewarded[:, idx].mean()) if idx else None for g, idx in groups.items()}})
+    return rows
+
+
+def table(run_dir: Path, rows: list[dict], episodes: int) -> str:
+    head = list(rows[0])
+    lines = [f"Behaviour schedules with the heads of {run_dir} ({episodes} episodes each); "
+             "the last three columns: share of steps rewarded.", "",
+             "| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
+    for r in rows:
+        cells = [r["schedule"]] + ["-" if r[k] is None else f"{r[k]:.2f}" if k.startswith(("fist", "blocks"))
+                                   else f"{100 * r[k]:.2f}%" for k in head[1:]]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from iu.agent.behaviour import SCHEDULES
+
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("run", type=Path, metavar="RUN_DIR")
+    p.add_argument("--schedules", nargs="+", default=list(SCHEDULES), choices=list(SCHEDULES),
+                   help="behaviour schedules to probe (default: all)")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per schedule (default 20)")
+    p.add_argument("--out", type=Path, help="also write the table to this file")
+    args = p.parse_args(argv)
+    if args.episodes < 1:
+        p.error(f"--episodes must be at least 1, got {args.episodes}")
+    try:
+        text = table(args.run, probe(args.run, args.schedules, args.episodes), args.episodes)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"behaviour_probe: {e}", file=sys.stderr)
+        return 2
+    print(text, end="")
+    if args.out:
+        from iu.experiments.files import atomic_write_bytes
+
+        atomic_write_bytes(args.out, text.encode())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
