@@ -9,8 +9,8 @@ action plus the run's exploration noise, the head chosen by each `--schedules` e
 `--episodes` fresh scenes per schedule, without learning. Per schedule: the share of steps with
 the fist out of the blocks' reach (between the outer wall and the farthest a block can
 be, where it touches none), the blocks moved per episode (by more than 2 cm), and the share of steps rewarded for the
-intentional task and for the pairwise near(block, block) and one-block pad tasks that the run
-has. A behaviour that keeps the fist out of reach writes nothing to the replay for the
+intentional task and (averaged over each group's tasks) for the pairwise near(block, block) and
+the one-block pad tasks that the run has. A behaviour that keeps the fist out of reach writes nothing to the replay for the
 block tasks to learn from. Reads the checkpoint only; writes nothing but `--out`.
 """
 
@@ -77,7 +77,7 @@ def probe(run_dir: Path, schedules: list[str], episodes: int, seed: int = 30_000
 def table(run_dir: Path, rows: list[dict], episodes: int) -> str:
     head = list(rows[0])
     lines = [f"Behaviour schedules with the heads of {run_dir} ({episodes} episodes each); "
-             "the last three columns: share of steps rewarded.", "",
+             "the last three columns: share of steps rewarded (a group's: averaged over its tasks).", "",
              "| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for r in rows:
         cells = [r["schedule"]] + ["-" if r[k] is None else f"{r[k]:.2f}" if k.startswith(("fist", "blocks"))
