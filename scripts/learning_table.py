@@ -3,8 +3,8 @@
 
 Run folders are named `<variant>-k<tasks>-s<seed>` (or, inside an `iu sweep` folder,
 `k<tasks>-<schedule>-s<seed>`, whose variant is the preset its agent's values are, "paper" or
-"default", else the sweep folder's name); the runs of one variant and task count
-are its seeds. Per row, at a common budget (`--at`, default the largest step every run of the row
+"default", else the sweep folder's name, then its schedule unless that is "fixed"); the runs of
+one variant and task count are its seeds. Per row, at a common budget (`--at`, default the largest step every run of the row
 reached): the intentional task's test reward as the mean of each run's last three evaluations
 up to the budget (mean over seeds, min-max), its fraction of the scripted pusher's level, the
 mean of every head's last evaluation, the critic's mean Q (replayed actions, every head) against
@@ -38,6 +38,8 @@ def load(run: Path) -> dict:
     swept = re.fullmatch(r"k(\d+)-([\w-]+)-s(\d+)", run.name)  # an `iu sweep` run: its sweep is the variant
     if swept:
         variant = _preset_of(config.get("agent", {})) or run.resolve().parent.name
+        if swept[2] != "fixed":  # another behaviour schedule is another variant
+            variant = f"{variant}, {swept[2]}"
         return {"variant": variant, "tasks": int(swept[1]), "seed": int(swept[3]), "config": config, "rows": rows}
     if not match:
         raise ValueError(f"{run}: run folders are named <variant>-k<tasks>-s<seed> (or an iu sweep's k<tasks>-<schedule>-s<seed>)")

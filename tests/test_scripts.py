@@ -105,6 +105,10 @@ def test_learning_table_names_a_sweep_run_by_the_preset_its_values_are(tmp_path:
         config = json.loads((run / "config.json").read_text())
         (run / "config.json").write_text(json.dumps({**config, "agent": agent}))
         assert load(run)["variant"] == variant
+    other = _study_run(tmp_path / "default" / "mysweep" / "k2-uniform-s0", [0.0, 0.1], seed=0)
+    config = json.loads((other / "config.json").read_text())
+    (other / "config.json").write_text(json.dumps({**config, "agent": default}))
+    assert load(other)["variant"] == "default, uniform"  # another schedule: another row
 
 
 def test_behaviour_probe_measures_where_the_fist_goes(tmp_path: Path, monkeypatch, capsys) -> None:
