@@ -6,12 +6,14 @@
 
 Loads the run's checkpoint and acts as the training loop does (the followed head's greedy
 action plus the run's exploration noise, the head chosen by each `--schedules` entry) for
-`--episodes` fresh scenes per schedule, without learning. Per schedule: the share of steps with
-the fist out of the blocks' reach (between the outer wall and the farthest a block can
-be, where it touches none), the blocks moved per episode (by more than 2 cm), and the share of steps rewarded for the
-intentional task and (averaged over each group's tasks) for the pairwise near(block, block) and
-the one-block pad tasks that the run has. A behaviour that keeps the fist out of reach writes nothing to the replay for the
-block tasks to learn from. Reads the checkpoint only; writes nothing but `--out`.
+`--episodes` fresh scenes per schedule, without learning (`--greedy`: without the noise, as in
+a test episode). Per schedule: the share of steps with the fist out of the blocks' reach
+(between the outer wall and the farthest a block can be, where it touches none), the blocks
+moved per episode (by more than 2 cm), and the share of steps rewarded for the intentional
+task and (averaged over each group's tasks) for the pairwise near(block, block) and the
+one-block pad tasks that the run has. A behaviour that keeps the fist out of reach writes
+nothing to the replay for the block tasks to learn from. Reads the checkpoint only; writes
+nothing but `--out`.
 """
 
 from __future__ import annotations
@@ -23,8 +25,9 @@ from pathlib import Path
 import numpy as np
 
 
-def probe(run_dir: Path, schedules: list[str], episodes: int, seed: int = 30_000) -> list[dict]:
-    """One row per schedule (see the module's docstring)."""
+def probe(run_dir: Path, schedules: list[str], episodes: int, seed: int = 30_000, greedy: bool = False) -> list[dict]:
+    """One row per schedule (see the module's docstring); `greedy`: without exploration noise,
+    as in a test episode."""
     import torch
 
     from iu.agent.behaviour import make_exploration, make_schedule
@@ -58,7 +61,8 @@ def probe(run_dir: Path, schedules: list[str], episodes: int, seed: int = 30_000
             head = schedule.start_episode(obs, run.learner)
             start = scene.positions()
             for _ in range(env.episode_steps):
-                obs, _, terminated, truncated, info = env.step(noise(run.learner.act(obs[None], head)[0]))
+                action = run.learner.act(obs[None], head)[0]
+                obs, _, terminated, truncated, info = env.step(action if greedy else noise(action))
                 head = schedule.step(info["rewards"])
                 rewards.append(info["rewards"] > 0)
                 fist = scene.positions()["fist"]
@@ -74,9 +78,10 @@ def probe(run_dir: Path, schedules: list[str], episodes: int, seed: int = 30_000
     return rows
 
 
-def table(run_dir: Path, rows: list[dict], episodes: int) -> str:
+def table(run_dir: Path, rows: list[dict], episodes: int, greedy: bool = False) -> str:
     head = list(rows[0])
-    lines = [f"Behaviour schedules with the heads of {run_dir} ({episodes} episodes each); "
+    lines = [f"Behaviour schedules with the heads of {run_dir} ({episodes} episodes each"
+             f"{', greedy: no exploration noise' if greedy else ''}); "
              "the last three columns: share of steps rewarded (a group's: averaged over its tasks).", "",
              "| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for r in rows:
@@ -94,12 +99,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--schedules", nargs="+", default=list(SCHEDULES), choices=list(SCHEDULES),
                    help="behaviour schedules to probe (default: all)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per schedule (default 20)")
+    p.add_argument("--greedy", action="store_true", help="act without exploration noise, as a test episode does")
     p.add_argument("--out", type=Path, help="also write the table to this file")
     args = p.parse_args(argv)
     if args.episodes < 1:
         p.error(f"--episodes must be at least 1, got {args.episodes}")
     try:
-        text = table(args.run, probe(args.run, args.schedules, args.episodes), args.episodes)
+        text = table(args.run, probe(args.run, args.schedules, args.episodes, greedy=args.greedy), args.episodes,
+                     args.greedy)
     except (ValueError, FileNotFoundError) as e:
         print(f"behaviour_probe: {e}", file=sys.stderr)
         return 2

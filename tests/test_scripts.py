@@ -142,5 +142,7 @@ def test_behaviour_probe_measures_where_the_fist_goes(tmp_path: Path, monkeypatc
     assert probe["main"]([str(run), "--schedules", "fixed", "uniform", "--episodes", "1", "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "| uniform |" in printed and out.read_text() == printed
+    assert probe["main"]([str(run), "--schedules", "fixed", "--episodes", "1", "--greedy"]) == 0
+    assert "greedy: no exploration noise" in capsys.readouterr().out
     assert probe["main"]([str(tmp_path / "missing")]) == 2
     assert "behaviour_probe:" in capsys.readouterr().err
