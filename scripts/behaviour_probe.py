@@ -2,7 +2,7 @@
 """How well each behaviour schedule explores, with one trained run's heads.
 
     .venv/bin/python scripts/behaviour_probe.py sweeps/default/fig5-left/k43-fixed-s0
-    .venv/bin/python scripts/behaviour_probe.py RUN_DIR --schedules fixed uniform --episodes 20 --out probe.md
+    .venv/bin/python scripts/behaviour_probe.py RUN_DIR --schedules fixed uniform --episodes 40 --out probe.md
 
 Loads the run's checkpoint and acts as the training loop does (the followed head's greedy
 action plus the run's exploration noise, the head chosen by each `--schedules` entry) for
@@ -11,9 +11,12 @@ a test episode). Per schedule: the share of steps with the fist out of the block
 (between the outer wall and the farthest a block can be, where it touches none), the blocks
 moved per episode (by more than 2 cm), and the share of steps rewarded for the intentional
 task and (averaged over each group's tasks) for the pairwise near(block, block) and the
-one-block pad tasks that the run has. A behaviour that keeps the fist out of reach writes
-nothing to the replay for the block tasks to learn from. Reads the checkpoint only; writes
-nothing but `--out`.
+one-block pad tasks that the run has, with the number of episodes in which any of them was
+(a block left on the pad is rewarded at every later step of its episode). A behaviour that
+keeps the fist out of reach writes nothing to the replay for the block tasks to learn from.
+Each schedule starts from a fresh
+generator (not the run's checkpointed one), and the observation statistics stay as the
+checkpoint has them. Reads the checkpoint only; writes nothing but `--out`.
 """
 
 from __future__ import annotations
@@ -54,7 +57,7 @@ def probe(run_dir: Path, schedules: list[str], episodes: int, seed: int = 30_000
     for name in schedules:
         noise = make_exploration(run.config.agent, env.action_space.shape[0], 0)
         schedule = make_schedule(name, K, run.intentional_index, np.random.default_rng(0))
-        out_of_reach, moved, rewards = [], [], []
+        out_of_reach, moved, rewards, episode_of = [], [], [], []
         for episode in range(episodes):
             obs, _ = env.reset(seed=seed + episode)
             noise.reset()
@@ -65,28 +68,32 @@ def probe(run_dir: Path, schedules: list[str], episodes: int, seed: int = 30_000
                 obs, _, terminated, truncated, info = env.step(action if greedy else noise(action))
                 head = schedule.step(info["rewards"])
                 rewards.append(info["rewards"] > 0)
+                episode_of.append(episode)
                 fist = scene.positions()["fist"]
                 out_of_reach.append(max(abs(fist[0]), abs(fist[1])) > reach)
                 if terminated or truncated:
                     break
             end = scene.positions()
             moved.append(sum(np.linalg.norm(end[b][:2] - start[b][:2]) > 0.02 for b in blocks))
-        rewarded = np.array(rewards)
+        rewarded, episode_of = np.array(rewards), np.array(episode_of)
         rows.append({"schedule": name, "fist out of reach": float(np.mean(out_of_reach)),
                      "blocks moved per episode": float(np.mean(moved)),
-                     **{g: float(rewarded[:, idx].mean()) if idx else None for g, idx in groups.items()}})
+                     **{g: None if not idx else (float(rewarded[:, idx].mean()),
+                                                 len(set(episode_of[rewarded[:, idx].any(axis=1)])))
+                        for g, idx in groups.items()}})
     return rows
 
 
 def table(run_dir: Path, rows: list[dict], episodes: int, greedy: bool = False) -> str:
     head = list(rows[0])
     lines = [f"Behaviour schedules with the heads of {run_dir} ({episodes} episodes each"
-             f"{', greedy: no exploration noise' if greedy else ''}); "
-             "the last three columns: share of steps rewarded (a group's: averaged over its tasks).", "",
+             f"{', greedy: no exploration noise' if greedy else ''}); the last three columns: the "
+             "share of steps rewarded (a group's: averaged over its tasks), and in how many episodes "
+             "any of them was.", "",
              "| " + " | ".join(head) + " |", "|---|" + "---:|" * (len(head) - 1)]
     for r in rows:
         cells = [r["schedule"]] + ["-" if r[k] is None else f"{r[k]:.2f}" if k.startswith(("fist", "blocks"))
-                                   else f"{100 * r[k]:.2f}%" for k in head[1:]]
+                                   else f"{100 * r[k][0]:.2f}% ({r[k][1]} ep.)" for k in head[1:]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 

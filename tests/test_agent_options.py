@@ -153,6 +153,32 @@ def test_the_pool_holds_the_transitions_whose_return_reaches_a_rare_reward():
     assert len(buf.rewarded_pool()) == 10 * 7
 
 
+def test_the_pool_follows_the_ring_when_it_is_full():
+    """700 transitions (7 episodes of 100) in a ring of 230: the stored ones are 470-699, the
+    last episode runs across the ring's end (its step 89 in the last row, 90 in the first), and
+    the newest transition, mid-episode, ends every return."""
+    buf = ReplayBuffer(230, OBS, ACT, 3, seed=0, n_step=3, rewarded_fraction=0.5)
+    _sparse_stream(buf, episodes=7, rewarded_at=(2, 51, 91))
+    assert (int(buf._data[229, 0]), int(buf._data[229, 1]), int(buf._data[0, 1])) == (6, 89, 90)
+
+    def pooled():
+        buf._added_since_pool = buf.POOL_REFRESH  # rebuild now
+        return sorted((int(buf._data[r, 0]), int(buf._data[r, 1])) for r in buf.rewarded_pool())
+
+    leads = [0, 1, 2, 49, 50, 51, 89, 90, 91]  # each reward and the two steps before it
+    assert pooled() == [(4, 89), (4, 90), (4, 91)] + [(e, t) for e in (5, 6) for t in leads]
+
+    def add(t, reward):  # episode 7 goes on; its step t is the newest
+        buf.add(np.r_[7, t, np.zeros(OBS - 2)], np.zeros(ACT), np.array([reward, 0.0, 0.0]),
+                np.r_[7, t + 1, np.zeros(OBS - 2)])
+
+    add(0, 0.0)
+    add(1, 0.0)
+    assert (7, 0) not in pooled() and len(pooled()) == 21  # their returns end at the newest, unrewarded
+    add(2, 1.0)
+    assert [p for p in pooled() if p[0] == 7] == [(7, 0), (7, 1), (7, 2)]
+
+
 def test_a_rewarded_fraction_draws_that_share_of_the_batch_from_the_pool():
     buf = ReplayBuffer(5000, OBS, ACT, 3, seed=0, n_step=1, rewarded_fraction=0.5)
     _sparse_stream(buf)

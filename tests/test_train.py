@@ -65,7 +65,7 @@ def test_resume_equals_an_uninterrupted_run(tmp_path, monkeypatch, options):
     """Also with every learning option on (the autograd learner, its second critic and noise
     generator, n-step sampling, the exploration's generators, the rewarded pool all come back
     from the checkpoint)."""
-    monkeypatch.setattr(ReplayBuffer, "POOL_REFRESH", 150)  # rebuilt on both sides of the split
+    monkeypatch.setattr(ReplayBuffer, "POOL_REFRESH", 170)  # rebuilt on both sides of the split, not at it
     agent = AgentConfig(warmup=100, replay_size=5_000, **options)
     whole = read_metrics(train(tiny(tmp_path / "whole", agent=agent), progress=False))
     train(tiny(tmp_path / "split", steps=400, agent=agent), progress=False)

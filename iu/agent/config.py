@@ -162,8 +162,8 @@ class AgentConfig:
     action_l2: float = 0.0
     """Weight of HER's action penalty on the actor, `action_l2 (1/B) sum_j sum_i mean_d
     mu_i(s_j)_d^2` added to eq. 4's loss (HER uses 1); 0 (default) is the paper's actor loss.
-    It keeps a head whose critic is still flat from driving the fist at full speed into a
-    wall, out of the blocks' reach."""
+    Meant to pull a head whose critic is still flat back from full-speed actions (on
+    fig3-right it did not help: docs/results.md)."""
 
     rewarded_fraction: float = 0.0
     """Share of each minibatch drawn from the stored transitions that reach a rare task's reward

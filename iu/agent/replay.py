@@ -50,7 +50,9 @@ class ReplayBuffer:
     *rewarded pool* instead: the transitions whose return (as sampled: up to n_step rewards of
     the same episode) holds a positive reward of a rare task, a task rewarded in fewer than
     `rare_share` of the stored transitions. The pool is rebuilt from the stored rewards every
-    `POOL_REFRESH` stored transitions; while it is empty every row is uniform.
+    `POOL_REFRESH` stored transitions; while it is empty every row is uniform. Once the ring is
+    full, the rows overwritten since the last build stay in the pool until the next one (at most
+    `POOL_REFRESH` of `capacity`).
     """
 
     POOL_REFRESH = 1000
@@ -168,16 +170,19 @@ class ReplayBuffer:
         return {"replay_pool_share": len(self._pool) / self._pool_size_at_build,
                 "replay_rare_tasks": self._rare_at_build}
 
-    def rare_tasks(self) -> np.ndarray:
+    def rare_tasks(self, rewarded: np.ndarray | None = None) -> np.ndarray:
         """Indices of the tasks rewarded in some but fewer than `rare_share` of the stored
-        transitions (those that fill the rewarded pool)."""
-        share = (self._data[:self._size, self._cols[2]:self._cols[3]] > 0).mean(axis=0)
+        transitions (those that fill the rewarded pool); `rewarded`: the stored rewards > 0,
+        (N, K), if already at hand."""
+        if rewarded is None:
+            rewarded = self._data[:self._size, self._cols[2]:self._cols[3]] > 0
+        share = rewarded.mean(axis=0)
         return np.flatnonzero((share > 0) & (share < self.rare_share))
 
     def _build_pool(self) -> np.ndarray:
         n, c = self._size, self._cols
         rewarded = self._data[:n, c[2]:c[3]] > 0
-        rare = self.rare_tasks()
+        rare = self.rare_tasks(rewarded)
         self._pool_size_at_build, self._rare_at_build = n, int(len(rare))
         reach = rewarded[:, rare].any(axis=1)
         if self.n_step > 1:  # a return reaches the rewards up to n_step - 1 steps on, in its episode
