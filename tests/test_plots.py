@@ -140,6 +140,31 @@ def test_plot_run_and_chosen_run(sweep_dir: Path, tmp_path: Path) -> None:
     assert not (out / "heads-k6-fixed-s0.png").exists()
 
 
+def test_intentional_figures_carry_the_scripted_level(sweep_dir: Path, tmp_path: Path, monkeypatch) -> None:
+    """Both intentional-task figures (per schedule, and the schedules compared) draw the scripted
+    pusher's level as a dashed horizontal line at its reward, labelled with it."""
+    from iu.experiments.scripted import ScriptedLevel
+
+    level = ScriptedLevel("fig3-left", "near(red, blue)", 0.862, 0.9, 50, 0)
+    drawn = {}
+
+    def keep(fig, out_dir, stem):
+        ax = fig.axes[0]
+        drawn[stem] = [(line.get_ydata()[0], line.get_linestyle(), line.get_label()) for line in ax.get_lines()
+                       if len(set(line.get_ydata())) == 1 and line.get_linestyle() == "--"]
+        return []
+
+    monkeypatch.setattr(plots, "_save", keep)
+    runs = plots.load_sweep(sweep_dir)
+    plots.plot_intentional(runs, tmp_path, "fixed", level)
+    plots.plot_schedules(runs, tmp_path, level)
+    assert set(drawn) == {"intentional-fixed", "schedules-k6"}
+    for lines in drawn.values():
+        assert [(y, label) for y, _, label in lines] == [(0.862, "scripted pusher (0.86, 50 episodes)")]
+    plots.plot_schedules(runs, tmp_path)  # no reference: no line
+    assert drawn["schedules-k6"] == []
+
+
 def test_single_schedule_sweep_has_no_comparison(tmp_path: Path) -> None:
     for seed in range(2):
         write_run(tmp_path / f"k1-fixed-s{seed}", tasks=1, seed=seed)

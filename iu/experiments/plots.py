@@ -329,9 +329,7 @@ def plot_intentional(runs: list[RunData], out_dir: Path, schedule: str, referenc
     any_partial = False
     for i, ((_, tasks), group) in enumerate(sorted(groups.items(), key=lambda kv: kv[0][1])):
         any_partial |= _draw_curve(ax, aggregate(group), curve_label(tasks), f"C{i}")
-    if reference is not None:
-        ax.axhline(reference.reward, color="0.3", linestyle="--", linewidth=1.0,
-                   label=f"scripted pusher ({reference.reward:.2f}, {reference.episodes} episodes)")
+    _draw_reference(ax, reference)
     title = f"{first.experiment}: {first.intentional_task}"
     if schedule != "fixed":
         title += f" (schedule {schedule})"
@@ -340,8 +338,16 @@ def plot_intentional(runs: list[RunData], out_dir: Path, schedule: str, referenc
     return _save(fig, out_dir, f"intentional-{schedule}")
 
 
-def plot_schedules(runs: list[RunData], out_dir: Path) -> list[Path]:
-    """Schedules compared at the largest task count that every schedule has (empty if < 2)."""
+def _draw_reference(ax, reference) -> None:
+    """The scripted pusher's level (a `ScriptedLevel`, or None: nothing) as a dashed line."""
+    if reference is not None:
+        ax.axhline(reference.reward, color="0.3", linestyle="--", linewidth=1.0,
+                   label=f"scripted pusher ({reference.reward:.2f}, {reference.episodes} episodes)")
+
+
+def plot_schedules(runs: list[RunData], out_dir: Path, reference=None) -> list[Path]:
+    """Schedules compared at the largest task count that every schedule has (empty if < 2), with
+    the scripted pusher's level as in `plot_intentional`."""
     schedules = _schedules(runs)
     if len(schedules) < 2:
         return []
@@ -355,6 +361,7 @@ def plot_schedules(runs: list[RunData], out_dir: Path) -> list[Path]:
     for i, schedule in enumerate(schedules):
         group = [r for r in runs if r.schedule == schedule and r.tasks == tasks]
         any_partial |= _draw_curve(ax, aggregate(group), schedule, f"C{i}")
+    _draw_reference(ax, reference)
     ax.set_title(f"{runs[0].experiment}: {runs[0].intentional_task}, "
                  f"{curve_label(tasks)}: behaviour schedules")
     _finish_axes(ax, any_partial, fig)
@@ -615,7 +622,7 @@ def plot_sweep(sweep_dir: str | Path, out_dir: str | Path | None = None,
     reference = scripted_reference(runs[0]) if scripted else None
     for schedule in _schedules(runs):
         written += plot_intentional(runs, out, schedule, reference)
-    written += plot_schedules(runs, out)
+    written += plot_schedules(runs, out, reference)
     if run is not None:
         written += plot_run(run, out, max_step)
     else:
