@@ -16,10 +16,11 @@ tasks=${2:?tasks}; seed=${3:?seed}; steps=${4:?steps}; experiment=${5:-fig3-left
 # Every other variant is the paper agent with the changes its name lists.
 td3hp="--tau 0.005 --critic-l2 0 --actor-lr 0.001 --critic-lr 0.001"
 schedule=fixed
+sweep_run=""  # the default agent under a schedule: a run of iu sweep's layout
 case "$variant" in
-  default)               flags="--agent default" ;;
+  default)               sweep_run=1; flags="--agent default" ;;
   default-random-episode|default-switch-on-success|default-uniform|default-adaptive)
-                         schedule=${variant#default-}; flags="--agent default --schedule $schedule" ;;
+                         sweep_run=1; schedule=${variant#default-}; flags="--agent default --schedule $schedule" ;;
   default-rewarded)      flags="--agent default --rewarded-fraction 0.5" ;;
   default-action-l2)     flags="--agent default --action-l2 1" ;;
   paper)                 flags="--agent paper" ;;
@@ -31,12 +32,12 @@ case "$variant" in
   *) echo "learning_study.sh: unknown variant $variant" >&2; exit 2 ;;
 esac
 root="$(cd "$(dirname "$0")/.." && pwd)"
-case "$variant" in
-  default|default-random-episode|default-switch-on-success|default-uniform|default-adaptive)
-     out="sweeps/default/$experiment/k$tasks-$schedule-s$seed" ;;
-  *) name="$variant"; [ "$experiment" = fig3-left ] || name="$variant-$experiment"
-     out="sweeps/learning/$name-k$tasks-s$seed" ;;
-esac
+if [ -n "$sweep_run" ]; then
+  out="sweeps/default/$experiment/k$tasks-$schedule-s$seed"
+else
+  name="$variant"; [ "$experiment" = fig3-left ] || name="$variant-$experiment"
+  out="sweeps/learning/$name-k$tasks-s$seed"
+fi
 export OMP_NUM_THREADS=1
 if [ -f "$out/checkpoint.pt" ]; then
   exec "$root/.venv/bin/iu" train --resume "$out" --steps "$steps" --threads 1

@@ -188,10 +188,9 @@ class ReplayBuffer:
         if self.n_step > 1:  # a return reaches the rewards up to n_step - 1 steps on, in its episode
             hit = reach
             continues = self._data[:n, c[5]] == 0.0  # row i's episode goes on in its successor
-            continues[(self._pos - 1) % self.capacity if n == self.capacity else n - 1] = False  # newest
-            for _ in range(1, self.n_step):
-                ahead = np.roll(reach, -1) if n == self.capacity else np.append(reach[1:], False)
-                reach = hit | (continues & ahead)
+            continues[(self._pos - 1) % self.capacity] = False  # the newest has none stored yet
+            for _ in range(1, self.n_step):  # (row i's successor is row i + 1 of the ring)
+                reach = hit | (continues & np.roll(reach, -1))
         return np.flatnonzero(reach)
 
     def _sample_n_step(self, idx: np.ndarray) -> Batch:
