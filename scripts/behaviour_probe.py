@@ -117,11 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as e:
         print(f"behaviour_probe: {e}", file=sys.stderr)
         return 2
-    print(text, end="")
-    if args.out:
-        from iu.experiments.files import atomic_write_bytes
+    from iu.experiments.files import print_table
 
-        atomic_write_bytes(args.out, text.encode())
+    print_table(text, args.out)
     return 0
 
 

@@ -23,6 +23,12 @@ case "$variant" in
                          sweep_run=1; schedule=${variant#default-}; flags="--agent default --schedule $schedule" ;;
   default-rewarded)      flags="--agent default --rewarded-fraction 0.5" ;;
   default-action-l2)     flags="--agent default --action-l2 1" ;;
+  default-preact-0.1)    flags="--agent default --preact-l2 0.1" ;;
+  default-preact-0.01)   flags="--agent default --preact-l2 0.01" ;;
+  default-full-obs)      flags="--agent default --observation full" ;;
+  default-td3)           flags="--agent default --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
+  default-b256)          flags="--agent default --batch-size 256" ;;
+  default-sigma-0.5)     flags="--agent default --ou-sigma 0.5" ;;
   paper)                 flags="--agent paper" ;;
   td3hp)                 flags="--agent paper $td3hp" ;;
   td3hp-n5-clip)         flags="--agent paper $td3hp --n-step 5 --target-clip true" ;;

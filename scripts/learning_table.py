@@ -125,9 +125,9 @@ def main(argv: list[str] | None = None) -> int:
                      f"{band(s['final'] / scripted, 2)} | {band(s['heads'])} | {band(s['q'], 1)} | "
                      f"{band(s['value'], 1)} | {band(s['rate'], 0)} |")
     text = "\n".join(lines) + "\n"
-    print(text, end="")
-    if args.out:
-        args.out.write_text(text)
+    from iu.experiments.files import print_table
+
+    print_table(text, args.out)
     if args.plot:
         plot(groups, scripted, args.plot, args.at)
     return 0

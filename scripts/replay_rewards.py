@@ -22,7 +22,7 @@ import numpy as np
 
 from iu.agent.replay import ReplayBuffer
 from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint, read_json
-from iu.experiments.files import atomic_write_bytes
+from iu.experiments.files import print_table
 from iu.experiments.files import CONFIG_NAME
 
 
@@ -70,9 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         print("no run folder with a checkpoint holding a non-empty replay among the arguments", file=sys.stderr)
         return 1
     text = "\n".join(lines) + "\n"
-    print(text, end="")
-    if args.out:
-        atomic_write_bytes(args.out, text.encode())
+    print_table(text, args.out)
     return 0
 
 

@@ -285,11 +285,60 @@ def test_with_a_flat_critic_the_action_penalty_pulls_the_actions_to_zero(learner
     assert moved[0.0] == pytest.approx(0.0, abs=1e-6) and moved[1.0] > 0.1
 
 
+@pytest.mark.parametrize("learner", ["fast", "autograd"])
+def test_the_preactivation_penalty_brings_back_deeply_saturated_heads(learner):
+    """Deep in tanh's flat end (u = 8) the action penalty's gradient, like the critic's, is
+    scaled by 1 - mu^2 ~ 5e-7 and moves nothing; the pre-activation penalty's is not, and brings
+    the heads back to where the critic's gradient reaches them again."""
+    after = {}
+    for option in ("action_l2", "preact_l2"):
+        agent = make_learner(_small(**{option: 1.0}, learner=learner, actor_lr=1e-2, critic_lr=1e-30), OBS, ACT, 3,
+                             seed=0)
+        with torch.no_grad():
+            agent.state.critic.u.zero_()  # Q no longer depends on the action
+            agent.state.actor.w4.zero_()
+            agent.state.actor.b4.fill_(8.0)  # every head at u = 8, mu = tanh(8)
+        for step in range(100):
+            agent.update(_batch(16, 3, seed=step))
+        after[option] = agent.state.actor.b4.detach().clone()
+    assert after["action_l2"].min().item() > 7.99
+    assert after["preact_l2"].max().item() < 7.9
+
+
+def test_actor_saturation_is_the_share_of_outputs_past_tanh_s_flat_end():
+    agent = make_learner(_small(), OBS, ACT, 4, seed=0)
+    obs = np.random.default_rng(0).normal(size=(50, OBS)).astype(np.float32)
+    assert agent.actor_saturation(obs) == 0.0  # a fresh actor's outputs are near 0
+    with torch.no_grad():
+        agent.state.actor.w4.zero_()
+        agent.state.actor.b4[:1].fill_(-4.0)  # head 0 of 4 saturated in both dimensions
+    assert agent.actor_saturation(obs) == 0.25
+
+
+def test_replay_spread_observations_are_evenly_spaced_and_draw_nothing():
+    replay = ReplayBuffer(100, OBS, ACT, 2, seed=0)
+    for t in range(10):
+        replay.add(np.full(OBS, t), np.zeros(ACT), np.zeros(2), np.zeros(OBS))
+    state = replay._rng.bit_generator.state
+    assert replay.spread_observations(4)[:, 0].tolist() == [0, 3, 6, 9]
+    assert len(replay.spread_observations(50)) == 10 and replay._rng.bit_generator.state == state
+
+
+def test_preactivations_are_the_actions_before_tanh():
+    agent = make_learner(_small(), OBS, ACT, 4, seed=0)
+    obs = torch.randn(6, OBS, generator=torch.Generator().manual_seed(2))
+    actor = agent.state.actor
+    u = actor.preactivations(obs)
+    torch.testing.assert_close(torch.tanh(u), actor(obs))
+    with torch.no_grad():
+        torch.testing.assert_close(actor.saved_preactivations(actor.forward_train(obs)[1]), u)
+
+
 # ---------------------------------------------------------------- the learners agree
 
 
 @pytest.mark.parametrize("options", [{}, {"n_step": 3, "target_clip": True}, {"critic_form": "additive"},
-                                     {"obs_norm": True}, {"action_l2": 1.0}])
+                                     {"obs_norm": True}, {"action_l2": 1.0}, {"preact_l2": 0.5}])
 @pytest.mark.parametrize("K", [1, 5])
 def test_fast_autograd_and_reference_learners_agree(options, K):
     """Same init, same batches: the fast path, the autograd learner and the per-head
@@ -471,7 +520,8 @@ def test_exploration_state_round_trips_and_reads_an_ou_only_state():
 @pytest.mark.parametrize("field,value", [("exploration", "levy"), ("epsilon", 1.5), ("gaussian_sigma", -1.0),
                                          ("learner", "jax"), ("target_noise", -0.1), ("actor_delay", 0),
                                          ("reward_min", 2.0), ("target_clip", "yes"),
-                                         ("rewarded_fraction", 1.0), ("rare_share", 0.0), ("action_l2", -1.0)])
+                                         ("rewarded_fraction", 1.0), ("rare_share", 0.0), ("action_l2", -1.0),
+                                         ("preact_l2", -1.0)])
 def test_bad_options_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         _small(**{field: value})

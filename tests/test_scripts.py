@@ -146,3 +146,33 @@ def test_behaviour_probe_measures_where_the_fist_goes(tmp_path: Path, monkeypatc
     assert "greedy: no exploration noise" in capsys.readouterr().out
     assert probe["main"]([str(tmp_path / "missing")]) == 2
     assert "behaviour_probe:" in capsys.readouterr().err
+
+
+def test_actor_saturation_reads_the_heads_pre_tanh_outputs(tmp_path: Path, capsys) -> None:
+    """A run whose heads are pinned deep in tanh's flat end reads as saturated everywhere; a fresh
+    one as not at all; a run folder without a checkpoint is a clear error."""
+    import torch
+
+    from iu.agent import AgentConfig
+    from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
+    from iu.experiments.train import TrainConfig, train
+
+    run = train(TrainConfig(experiment="fig3-left", tasks=6, steps=200, eval_every=200, eval_episodes=1,
+                            eval_episodes_intentional=1, threads=1, out=str(tmp_path / "k6-fixed-s0"),
+                            agent=AgentConfig(warmup=100, replay_size=1000, actor_lr=1e-12)), progress=False)
+    script = runpy.run_path(str(SCRIPTS / "actor_saturation.py"))
+    fresh = script["measure"](run, states=100)
+    assert fresh["step"] == 200 and fresh["heads"] == 6 and fresh["every head"]["abs u > 3"] == 0.0
+    ckpt = load_checkpoint(run / CHECKPOINT_NAME)
+    ckpt["learner"]["actor"]["w4"] = torch.zeros_like(ckpt["learner"]["actor"]["w4"])
+    ckpt["learner"]["actor"]["b4"] = torch.full_like(ckpt["learner"]["actor"]["b4"], 5.0)
+    save_checkpoint(run / CHECKPOINT_NAME, ckpt)
+    pinned = script["measure"](run, states=100)
+    assert pinned["intentional"]["abs u > 3"] == 1.0 and pinned["every head"]["median abs u"] == pytest.approx(5.0)
+    assert 0.0 <= pinned["every head"]["saturated, critic points back"] <= 1.0
+    out = tmp_path / "saturation.md"
+    assert script["main"]([str(run), "--states", "50", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| 1.00 / 1.00 |" in printed and out.read_text() == printed
+    assert script["main"]([str(tmp_path / "missing")]) == 2
+    assert "actor_saturation:" in capsys.readouterr().err

@@ -42,6 +42,7 @@ def test_run_folder_holds_config_metrics_tensorboard_and_checkpoint(tmp_path):
         assert all(0.0 <= r <= 1.0 for r in row["test_reward"])
     assert rows[0]["test_episodes"][config["intentional_index"]] == 2
     assert "critic_loss" in rows[1] and "actor_loss" in rows[1]
+    assert rows[0]["actor_saturation"] is None and all(0.0 <= r["actor_saturation"] <= 1.0 for r in rows[1:])
     assert any(p.name.startswith("events.") for p in (run / "tb").iterdir())
     # The config file is enough to rebuild the run.
     loaded = load_run(run)
@@ -57,7 +58,8 @@ def test_same_seed_gives_bit_identical_metrics(tmp_path):
 
 
 LEARNING_OPTIONS = dict(n_step=3, target_clip=True, twin_critics=True, target_noise=0.2, actor_delay=2,
-                        exploration="gaussian", epsilon=0.1, obs_norm=True, rewarded_fraction=0.5, rare_share=0.2)
+                        exploration="gaussian", epsilon=0.1, obs_norm=True, rewarded_fraction=0.5, rare_share=0.2,
+                        preact_l2=0.1)
 
 
 @pytest.mark.parametrize("options", [{}, LEARNING_OPTIONS], ids=["default-agent", "learning-options"])
@@ -248,3 +250,14 @@ def test_a_count_task_s_rewards_set_the_clipped_targets_range():
                         agent=agent_config(reward_max=3.0)).resolved()
     assert given.agent.reward_max == 3.0
     assert TrainConfig(out="unused").resolved().agent.reward_max == 1.0
+
+
+def test_the_full_observation_reaches_the_playroom_and_the_run_folder(tmp_path):
+    """`observation="full"` adds the fist's arena position and every velocity (2 blocks: 4 + 2 + 2
+    + 4 values) to training, evaluation and a reloaded run alike; an unknown one is an error."""
+    run = train(tiny(tmp_path / "run", steps=400, observation="full"), progress=False)
+    assert json.loads((run / "config.json").read_text())["observation"] == "full"
+    loaded = load_run(run)
+    assert loaded.make_env().observation_space.shape == (12,) and loaded.learner.obs_dim == 12
+    with pytest.raises(ValueError, match="observation"):
+        train(tiny(tmp_path / "bad", observation="pixels"), progress=False)

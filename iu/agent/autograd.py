@@ -103,14 +103,22 @@ class AutogradLearner(Learner):
         # Actor step (eq. 4) through the updated first critic; its parameters get no gradient.
         a_loss = None
         if s.num_updates % cfg.actor_delay == 0:
-            actions = s.actor(obs)
+            if cfg.preact_l2 > 0:
+                u = s.actor.preactivations(obs)
+                actions = torch.tanh(u)
+            else:
+                actions = s.actor(obs)
             a_loss = actor_loss(s.critic(obs, actions))
             if cfg.action_l2 > 0:
                 a_loss = a_loss + action_penalty(actions, obs.shape[0], self.action_dim, cfg.action_l2)
+            if cfg.preact_l2 > 0:
+                a_loss = a_loss + action_penalty(u, obs.shape[0], self.action_dim, cfg.preact_l2)
             actor_params = list(s.actor.parameters())
             grads = torch.autograd.grad(a_loss, actor_params)
             for p, g in zip(actor_params, grads):
-                p.grad = g
+                # In the parameter's own layout: fused Adam reads the gradient's memory as if it
+                # were laid out like the parameter (an einsum's gradient may be transposed).
+                p.grad = g.contiguous()
             s.actor_opt.step()
             with torch.no_grad():
                 nets = [(s.actor, s.target_actor)] + [(c, t) for c, t, _ in critics]

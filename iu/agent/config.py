@@ -165,6 +165,13 @@ class AgentConfig:
     Meant to pull a head whose critic is still flat back from full-speed actions (on
     fig3-right it did not help: docs/results.md)."""
 
+    preact_l2: float = 0.0
+    """Weight of a penalty on the actor's pre-tanh outputs `u_i(s)` (`mu_i = tanh(u_i)`),
+    `preact_l2 (1/B) sum_j sum_i mean_d u_i(s_j)_d^2` added to eq. 4's loss (as SAC's code
+    regularises its pre-tanh mean); 0 (default) is the paper's actor loss. Unlike the action
+    penalty, its gradient does not vanish where tanh saturates, so it keeps the heads where
+    the critic's gradient still moves them (docs/learning.md)."""
+
     rewarded_fraction: float = 0.0
     """Share of each minibatch drawn from the stored transitions that reach a rare task's reward
     (its reward is positive there or within the next n_step - 1 steps of the same episode), the
@@ -269,6 +276,7 @@ class AgentConfig:
         number("epsilon", 0.0, 1.0, False, False)
         number("rewarded_fraction", 0.0, 1.0, False, True)
         number("action_l2", 0.0, math.inf, False, True)
+        number("preact_l2", 0.0, math.inf, False, True)
         number("rare_share", 0.0, 1.0, True, False)
         number("target_noise", 0.0, math.inf, False, True)
         number("target_noise_clip", 0.0, math.inf, False, True)

@@ -331,7 +331,13 @@ class Learner:
             B = obs.shape[0]
             a_loss = a_loss + action_penalty(actions, B, self.action_dim, cfg.action_l2)
             g_actions = g_actions + action_penalty_grad(actions, B, self.action_dim, cfg.action_l2)
-        self._actor_step.step(s.actor.backward(actor_saved, g_actions, lowp_grad=self._w3_shadow is not None))
+        g_preact = None
+        if cfg.preact_l2 > 0:
+            B, u = obs.shape[0], s.actor.saved_preactivations(actor_saved)
+            a_loss = a_loss + action_penalty(u, B, self.action_dim, cfg.preact_l2)
+            g_preact = action_penalty_grad(u, B, self.action_dim, cfg.preact_l2)
+        self._actor_step.step(s.actor.backward(actor_saved, g_actions, lowp_grad=self._w3_shadow is not None,
+                                               g_preact=g_preact))
         s.num_updates += 1
 
         metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": q.mean()}
@@ -403,6 +409,18 @@ class Learner:
             # Gathering the rows' head weights reads less memory than computing all K heads.
             a = actor.forward_heads(x, torch.as_tensor(idx, dtype=torch.long, device=self.device))
         return a.float().cpu().numpy()
+
+    SATURATED = 3.0  # |u| past which tanh'(u) = 1 - mu^2 < 0.01
+
+    @torch.no_grad()
+    def actor_saturation(self, obs: np.ndarray) -> float:
+        """The share of the actor's outputs (every head, every action dimension, at `obs`) whose
+        pre-tanh value is past `SATURATED`: there the critic's gradient reaches the actor scaled
+        by less than 1/100, and a head that points the fist the wrong way barely turns."""
+        if len(obs) == 0:
+            return float("nan")
+        u = self.state.actor.preactivations(self._obs(obs).to(self.state.actor.w1.dtype))
+        return (u.abs() > self.SATURATED).float().mean().item()
 
     def _act_one(self, obs: np.ndarray, h: int) -> np.ndarray:
         """`act` for one observation on the CPU (the training loop's call, once a step): the

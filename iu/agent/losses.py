@@ -73,7 +73,12 @@ def action_penalty(actions: torch.Tensor, batch_size: int, action_dim: int, weig
     L2 (Andrychowicz et al. 2017, their weight 1). `actions`: every head's action for every row
     of the batch, in any layout ((B, K, A) or head-major). Where a critic is flat in the action
     it pulls the actor back from tanh's saturated ends (full speed into a wall), which the
-    critic's gradient alone no longer leaves."""
+    critic's gradient alone no longer leaves.
+
+    The same expression of the pre-tanh outputs `u_i(s_j)` instead of the actions is the
+    pre-activation penalty (`AgentConfig.preact_l2`): its gradient `2 weight u / (B A)` keeps
+    its size where tanh saturates, where that of the action penalty, like the critic's,
+    vanishes with `1 - mu^2`."""
     return actions.pow(2).sum() * (weight / (batch_size * action_dim))
 
 

@@ -74,14 +74,28 @@ class Actor(nn.Module):
         act, heads = actor_heads_forward(h2, self.w3, self.b3, self.w4, self.b4, self.matmul_dtype, w3_lowp)
         return act.permute(2, 0, 1), (obs, h1, h2, heads)
 
+    def preactivations(self, obs: torch.Tensor) -> torch.Tensor:
+        """The heads' pre-tanh outputs `u_i(s)` (`mu_i = tanh(u_i)`), (B, K, A), in plain autograd
+        operations (the learners' pre-activation penalty, AgentConfig.preact_l2)."""
+        h3 = torch.tanh(torch.einsum("khj,bj->bkh", self.w3, self.torso(obs)) + self.b3)
+        return torch.einsum("kah,bkh->bka", self.w4, h3) + self.b4
+
+    def saved_preactivations(self, saved: tuple) -> torch.Tensor:
+        """`preactivations` from what `forward_train` saved, (B, K, A) (a view of head-major)."""
+        _, _, w4, h3, _ = saved[3]
+        return torch.baddbmm(self.b4.unsqueeze(2), w4, h3).permute(2, 0, 1)
+
     def backward(self, saved: tuple, g_actions: torch.Tensor,
-                 lowp_grad: bool = False) -> dict[str, torch.Tensor]:
+                 lowp_grad: bool = False, g_preact: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Gradients of `sum(g_actions * actions)` wrt every parameter, by name (the hand-written
-        backward pass of `forward_train`; g_actions (B, K, A)). With `lowp_grad`, the gradient of
-        W3 stays in the reduced `matmul_dtype` that its product returns (for an optimiser step
-        that reads it so); every other gradient is float32."""
+        backward pass of `forward_train`; g_actions (B, K, A)), plus `sum(g_preact * u)` where
+        `g_preact` (B, K, A), a gradient wrt the pre-tanh outputs, is given. With `lowp_grad`,
+        the gradient of W3 stays in the reduced `matmul_dtype` that its product returns (for an
+        optimiser step that reads it so); every other gradient is float32."""
         obs, h1, h2, heads = saved
-        dh2, dw3, db3, dw4, db4 = actor_heads_backward(heads, g_actions.permute(1, 2, 0), lowp_grad=lowp_grad)
+        dh2, dw3, db3, dw4, db4 = actor_heads_backward(
+            heads, g_actions.permute(1, 2, 0), lowp_grad=lowp_grad,
+            g_pre=None if g_preact is None else g_preact.permute(1, 2, 0))
         g2 = torch.ops.aten.tanh_backward(dh2, h2)
         g1 = torch.ops.aten.tanh_backward(torch.mm(g2, self.w2), h1)
         return {"w1": torch.mm(g1.t(), obs), "b1": g1.sum(0), "w2": torch.mm(g2.t(), h1), "b2": g2.sum(0),
@@ -275,20 +289,23 @@ def actor_heads_forward(h2, w3, b3, w4, b4, dtype=None, w3_lowp=None):
     return act, (h2, w3_flat, w4, h3, act)
 
 
-def actor_heads_backward(saved, g_act, need=(True,) * 5, lowp_grad=False):
-    """Gradients (dh2, dW3, db3, dW4, db4) of `sum(g_act * actions)` (g_act (K, A, B)), None
+def actor_heads_backward(saved, g_act, need=(True,) * 5, lowp_grad=False, g_pre=None):
+    """Gradients (dh2, dW3, db3, dW4, db4) of `sum(g_act * actions)` (g_act (K, A, B)), plus
+    `sum(g_pre * u)` with `g_pre` (K, A, B) a gradient wrt the pre-tanh outputs u if given; None
     where `need` (one flag per input of `actor_heads_forward`) is False. With `lowp_grad`, dW3
     is left in the reduced dtype of its product (if there was one)."""
     h2, w3_flat, w4, h3, act = saved
     K, H, B = h3.shape
-    if w3_flat.dtype in (torch.float32, torch.bfloat16) and kernels.usable(g_act, h3, act, w4,
-                                                                           action_size=w4.shape[1]):
+    if g_pre is None and w3_flat.dtype in (torch.float32, torch.bfloat16) and kernels.usable(
+            g_act, h3, act, w4, action_size=w4.shape[1]):
         # Everything between the actions' gradient and the two products in one pass.
         g3_mm, db3, dw4, db4 = kernels.actor_out_backward(g_act.contiguous(), act, h3.view(K * H, B), w4,
                                                           w3_flat.dtype)
         db3 = db3.view(K, H)
     else:
         g_out = torch.ops.aten.tanh_backward(g_act, act)  # (K, A, B)
+        if g_pre is not None:
+            g_out = g_out + g_pre
         dw4 = torch.bmm(g_out, h3.transpose(1, 2))
         db4 = g_out.sum(2)
         g3 = torch.bmm(w4.transpose(1, 2), g_out)  # (K, H, B)

@@ -20,12 +20,17 @@ from iu.agent.replay import Batch
 
 def actor_forward(actor: Actor, obs: torch.Tensor) -> torch.Tensor:
     """(B, K, A), head by head."""
+    return torch.tanh(actor_preactivations(actor, obs))
+
+
+def actor_preactivations(actor: Actor, obs: torch.Tensor) -> torch.Tensor:
+    """The pre-tanh outputs u_i(s), (B, K, A), head by head."""
     h1 = torch.tanh(F.linear(obs, actor.w1, actor.b1))
     h2 = torch.tanh(F.linear(h1, actor.w2, actor.b2))
     outs = []
     for i in range(actor.num_heads):
         h3 = torch.tanh(F.linear(h2, actor.w3[i], actor.b3[i]))
-        outs.append(torch.tanh(F.linear(h3, actor.w4[i], actor.b4[i])))
+        outs.append(F.linear(h3, actor.w4[i], actor.b4[i]))
     return torch.stack(outs, dim=1)
 
 
@@ -72,10 +77,13 @@ class ReferenceLearner:
         c_loss.backward()
         self.critic_opt.step()
 
-        actions = actor_forward(self.actor, obs)
+        u = actor_preactivations(self.actor, obs)
+        actions = torch.tanh(u)
         a_loss = actor_loss(critic_forward(self.critic, obs, actions))
         if cfg.action_l2 > 0:
             a_loss = a_loss + action_penalty(actions, obs.shape[0], actions.shape[2], cfg.action_l2)
+        if cfg.preact_l2 > 0:
+            a_loss = a_loss + action_penalty(u, obs.shape[0], actions.shape[2], cfg.preact_l2)
         self.actor_opt.zero_grad()
         a_loss.backward()
         self.actor_opt.step()

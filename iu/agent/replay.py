@@ -170,6 +170,12 @@ class ReplayBuffer:
         return {"replay_pool_share": len(self._pool) / self._pool_size_at_build,
                 "replay_rare_tasks": self._rare_at_build}
 
+    def spread_observations(self, count: int) -> np.ndarray:
+        """Up to `count` stored observations evenly spaced over the filled part, (n, obs_dim) (a
+        fixed probe of the replay for diagnostics: it draws nothing from the sampling generator)."""
+        idx = np.unique(np.linspace(0, self._size - 1, min(count, self._size)).astype(np.int64))
+        return self._data[idx, self._cols[0]:self._cols[1]].copy()
+
     def rare_tasks(self, rewarded: np.ndarray | None = None) -> np.ndarray:
         """Indices of the tasks rewarded in some but fewer than `rare_share` of the stored
         transitions (those that fill the rewarded pool); `rewarded`: the stored rewards > 0,

@@ -75,6 +75,14 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
     atomic_write(path, lambda handle: handle.write(data))
 
 
+def print_table(text: str, out: Path | None = None) -> None:
+    """Print a report's text (the scripts' tables) and, with `out`, write the same text there
+    atomically."""
+    print(text, end="")
+    if out:
+        atomic_write_bytes(Path(out), text.encode())
+
+
 @contextlib.contextmanager
 def exclusive_lock(path: Path, what: str) -> Iterator[None]:
     """Hold an exclusive advisory lock on `path` (created if missing) for the block; a

@@ -22,6 +22,7 @@ from iu.agent import AgentConfig, ReplayBuffer, make_exploration, make_learner, 
 from iu.agent.behaviour import check_schedule_name
 from iu.agent.config import check_device, check_training_steps, resolve_precision, stored_agent_config
 from iu.experiments import presets
+from iu.playroom.scene import OBSERVATIONS
 from iu.experiments.checkpoint import (
     CHECKPOINT_NAME,
     load_checkpoint,
@@ -35,6 +36,7 @@ from iu.experiments.metrics import METRICS_NAME, read_metrics_file
 
 PROGRESS_NAME = "progress.json"
 PROGRESS_EVERY = 1_000  # steps between progress.json updates (read by `iu sweep`)
+SATURATION_PROBE = 1_024  # replayed observations at which each evaluation row measures the actor's saturation
 
 
 @dataclass
@@ -69,6 +71,10 @@ class TrainConfig:
     """Torch CPU threads (0 leaves torch's default)."""
     scale: float | None = None
     """Arena scale override (default: the preset's)."""
+    observation: str | None = None
+    """The playroom's observation: "relative" (default; the paper's: each object's position
+    relative to the fist) or "full" (also the fist's position in the arena and the velocities of
+    the fist and every block: where the walls are, and what is moving)."""
     env: str | None = None
     """A registered Gymnasium id to train on instead of the playroom: a continuous (Box) action space, its reward vector from info["rewards"], a vector reward (MO-Gymnasium) or --rewards; --experiment, --tasks, --task-list and --scale then do not apply (docs/api.md)."""
     env_kwargs: str | None = None
@@ -108,6 +114,8 @@ class TrainConfig:
 
         if self.scale is not None and self.scale <= 0:
             raise ValueError(f"scale must be positive, got {self.scale}")
+        if self.observation is not None and self.observation not in OBSERVATIONS:
+            raise ValueError(f"observation must be one of {', '.join(OBSERVATIONS)}, got {self.observation!r}")
         check_schedule_name(self.schedule)
         check_device(self.agent.device)
 
@@ -117,7 +125,7 @@ class TrainConfig:
             if getattr(self, name) is not None and not str(getattr(self, name)).strip(" ,;"):
                 raise ValueError(f"--{name.replace('_', '-')} must not be empty")
         if self.env is not None:
-            for name in ("task_list", "scale"):
+            for name in ("task_list", "scale", "observation"):
                 if getattr(self, name) is not None:
                     raise ValueError(f"--{name.replace('_', '-')} is a playroom option; it does not apply with --env")
         elif self.env_kwargs is not None or self.rewards is not None or self.heads is not None:
@@ -239,6 +247,7 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
             scale=config.scale,
             tasks=task_list,
             intentional=config.intentional,
+            observation=config.observation or "relative",
         )
 
     return make_env
@@ -373,6 +382,8 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
             "train_reward": train_reward_sum / train_steps if train_steps else None,
             **{k: float(v) / loss_counts[k] for k, v in losses.items()},
             **replay.pool_stats(),
+            "actor_saturation": learner.actor_saturation(replay.spread_observations(SATURATION_PROBE)) if len(replay)
+            else None,
             **result.as_dict(),
         }
         metrics_rows.append(row)
@@ -490,6 +501,8 @@ def _log_tensorboard(writer, row: dict, task_names: list[str], intentional: int)
     for key in ("critic_loss", "actor_loss"):
         if key in row:
             writer.add_scalar(f"loss/{key}", row[key], step)
+    if row.get("actor_saturation") is not None:
+        writer.add_scalar("train/actor_saturation", row["actor_saturation"], step)
     for name, reward, success in zip(task_names, row["test_reward"], row["test_success"]):
         writer.add_scalar(f"test_reward/{name}", reward, step)
         writer.add_scalar(f"test_success/{name}", success, step)
