@@ -19,13 +19,14 @@ schedule=fixed
 sweep_run=""  # the default agent under a schedule: a run of iu sweep's layout
 case "$variant" in
   default)               sweep_run=1; flags="--agent default" ;;
-  default-random-episode|default-switch-on-success|default-uniform|default-adaptive)
+  default-random-episode|default-switch-on-success|default-uniform|default-segment|default-adaptive)
                          sweep_run=1; schedule=${variant#default-}; flags="--agent default --schedule $schedule" ;;
   default-rewarded)      flags="--agent default --rewarded-fraction 0.5" ;;
   default-action-l2)     flags="--agent default --action-l2 1" ;;
   default-preact-0.1)    flags="--agent default --preact-l2 0.1" ;;
   default-preact-0.01)   flags="--agent default --preact-l2 0.01" ;;
   default-full-obs)      flags="--agent default --observation full" ;;
+  default-observe-red-blue) flags="--agent default --observe red,blue" ;;
   default-td3)           flags="--agent default --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-b256)          flags="--agent default --batch-size 256" ;;
   default-sigma-0.5)     flags="--agent default --ou-sigma 0.5" ;;

@@ -80,6 +80,28 @@ def test_uniform_mixture_redraws_every_step():
     assert np.mean(np.diff(heads) != 0) > 0.6  # 2/3 expected
 
 
+def test_segment_redraws_every_n_steps_and_resumes():
+    s = make_schedule("segment", 4, 0, rng=0, steps=5)
+    heads = _episode(s, np.zeros((40, 4)))
+    # Constant within each block of 5 steps; a redraw lands on another head 3/4 of the time.
+    for k in range(0, 40, 5):
+        assert len(set(heads[k:k + 5])) == 1
+    counts = np.bincount([_episode(s, np.zeros((9, 4)))[5] for _ in range(800)], minlength=4)
+    assert counts.min() > 150
+    assert len(set(_episode(s, np.zeros((3, 4))))) == 1  # a new episode restarts the count
+    # steps 1 is the uniform mixture; a resumed schedule continues the same segment.
+    assert np.mean(np.diff(_episode(make_schedule("segment", 3, 0, rng=1, steps=1), np.zeros((600, 3)))) != 0) > 0.6
+    a = make_schedule("segment", 4, 0, rng=3, steps=7)
+    _episode(a, np.zeros((10, 4)))
+    b = make_schedule("segment", 4, 0, rng=4, steps=7)
+    b.load_state_dict(a.state_dict())
+    rest = np.zeros((20, 4))
+    assert [a.step(r) for r in rest] == [b.step(r) for r in rest]
+    for bad in (0, 2.5, True):
+        with pytest.raises(ValueError, match="steps >= 1"):
+            make_schedule("segment", 4, 0, steps=bad)
+
+
 class _FakeLearner:
     def __init__(self, q):
         self.q = np.asarray(q, dtype=np.float32)
@@ -104,8 +126,8 @@ def test_adaptive_favours_low_values_and_keeps_the_intentional_head():
 
 
 def test_schedules_by_name_and_state_round_trip():
-    assert set(SCHEDULES) == {"fixed", "random-episode", "switch-on-success", "uniform", "adaptive"}
-    with pytest.raises(ValueError, match="fixed.*random-episode.*switch-on-success.*uniform.*adaptive"):
+    assert set(SCHEDULES) == {"fixed", "random-episode", "switch-on-success", "uniform", "segment", "adaptive"}
+    with pytest.raises(ValueError, match="fixed.*random-episode.*switch-on-success.*uniform.*segment.*adaptive"):
         make_schedule("greedy", 3, 0)
     with pytest.raises(ValueError):
         make_schedule("fixed", 3, 3)

@@ -137,6 +137,25 @@ def test_full_observation():
     assert np.allclose(s.fist_velocity(), [0.5, 0.25], atol=0.02)   # max speed 0.5 m/s
 
 
+def test_observed_objects_choose_and_order_the_relative_observation():
+    """`observed` keeps only the named objects' fist-relative positions, in its order; the hidden
+    block is still simulated and still in the tasks."""
+    env = PlayroomEnv(blocks=3, pad=True, observed=("pad", "red"), tasks=["near(green, pad)"])
+    obs, info = env.reset(seed=4, options={"green": (0.1, 0.1)})
+    assert obs.shape == env.observation_space.shape == (4,)
+    for _ in range(3):
+        pos = env.positions()
+        np.testing.assert_array_equal(obs, np.concatenate([pos["pad"] - pos["fist"], pos["red"] - pos["fist"]])
+                                      .astype(np.float32))
+        obs, _, _, _, info = env.step(np.array([0.7, -0.3], np.float32))
+    assert "green" in env.positions() and info["rewards"].shape == (1,)
+    full = PlayroomEnv(blocks=2, observed=("blue",), observation="full")
+    assert full.reset(seed=0)[0].shape == (2 + 4 + 2 * 2,)
+    for bad in (("purple",), ("red", "red"), (), ("pad",)):
+        with pytest.raises(ValueError, match="observed must list distinct objects of this scene"):
+            PlayroomEnv(blocks=2, observed=bad)
+
+
 @pytest.mark.parametrize("kwargs, n_obs", [
     (dict(blocks=2), 4), (dict(blocks=3), 6), (dict(blocks=2, pad=True), 6),
     (dict(blocks=3, pad=True), 8), (dict(blocks=3, pad=True, scale=1.5), 8),

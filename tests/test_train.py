@@ -261,3 +261,14 @@ def test_the_full_observation_reaches_the_playroom_and_the_run_folder(tmp_path):
     assert loaded.make_env().observation_space.shape == (12,) and loaded.learner.obs_dim == 12
     with pytest.raises(ValueError, match="observation"):
         train(tiny(tmp_path / "bad", observation="pixels"), progress=False)
+
+
+def test_observe_hides_a_block_from_training_and_from_a_reloaded_run(tmp_path):
+    """`observe="red"` gives the agent only red's position (2 values of fig3-left's 4); a name
+    the scene lacks is an error before the run folder is made."""
+    run = train(tiny(tmp_path / "run", steps=400, observe="red"), progress=False)
+    loaded = load_run(run)
+    assert loaded.make_env().observation_space.shape == (2,) and loaded.learner.obs_dim == 2
+    with pytest.raises(ValueError, match="observed must list distinct objects"):
+        train(tiny(tmp_path / "bad", observe="red,green"), progress=False)
+    assert not (tmp_path / "bad").exists()

@@ -201,6 +201,38 @@ class Uniform(Schedule):
         return self.start_episode()
 
 
+class Segment(Schedule):
+    """SAC-X's uniform scheduler (Riedmiller et al. 2018): a head drawn uniformly from all K at
+    the start of each episode and again every `steps` steps (default 40, five per 200-step
+    episode), followed in between. Its two ends are the uniform mixture (`steps` 1) and
+    random-episode (`steps` >= the episode). The OU noise process is not reset at a switch."""
+
+    name = "segment"
+
+    def __init__(self, num_heads: int, intentional: int, rng=None, steps: int = 40):
+        super().__init__(num_heads, intentional, rng)
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+            raise ValueError(f"segment schedule needs steps >= 1, got {steps!r}")
+        self.steps, self.count = int(steps), 0
+
+    def start_episode(self, obs=None, learner=None) -> int:
+        self.head, self.count = int(self.rng.integers(self.num_heads)), 0
+        return self.head
+
+    def step(self, rewards: np.ndarray) -> int:
+        self.count += 1
+        if self.count == self.steps:
+            return self.start_episode()
+        return self.head
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "count": self.count}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.count = int(state["count"])
+
+
 class Adaptive(Schedule):
     """Chosen by the critics at the start of each episode, followed all episode.
 
@@ -241,7 +273,7 @@ class Adaptive(Schedule):
 
 
 SCHEDULES: dict[str, Callable[..., Schedule]] = {
-    cls.name: cls for cls in (Fixed, RandomEpisode, SwitchOnSuccess, Uniform, Adaptive)
+    cls.name: cls for cls in (Fixed, RandomEpisode, SwitchOnSuccess, Uniform, Segment, Adaptive)
 }
 
 
@@ -254,7 +286,7 @@ def check_schedule_name(name: str) -> None:
 def make_schedule(name: str, num_heads: int, intentional: int,
                   rng: np.random.Generator | int | None = None, **options) -> Schedule:
     """The schedule called `name` (one of `SCHEDULES`); `options` go to its constructor
-    (`adaptive`: temperature, intentional_prob)."""
+    (`adaptive`: temperature, intentional_prob; `segment`: steps)."""
     check_schedule_name(name)
     try:
         return SCHEDULES[name](num_heads, intentional, rng, **options)

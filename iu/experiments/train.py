@@ -64,7 +64,7 @@ class TrainConfig:
     eval_episodes_intentional: int = 50
     """Greedy test episodes of the intentional head at each evaluation."""
     schedule: str = "fixed"
-    """Behaviour schedule: fixed, random-episode, switch-on-success, uniform, adaptive."""
+    """Behaviour schedule: fixed, random-episode, switch-on-success, uniform, segment, adaptive."""
     save_replay: bool = True
     """Keep the replay buffer in checkpoints (needed for an exact resume; large for long runs)."""
     threads: int = 2
@@ -75,6 +75,10 @@ class TrainConfig:
     """The playroom's observation: "relative" (default; the paper's: each object's position
     relative to the fist) or "full" (also the fist's position in the arena and the velocities of
     the fist and every block: where the walls are, and what is moving)."""
+    observe: str | None = None
+    """The objects whose positions the playroom's observation holds, separated by commas, e.g.
+    "red,blue" (default: every block, then the pad). A block left out is still in the scene and
+    its tasks: a diagnostic of what the agent must attend to."""
     env: str | None = None
     """A registered Gymnasium id to train on instead of the playroom: a continuous (Box) action space, its reward vector from info["rewards"], a vector reward (MO-Gymnasium) or --rewards; --experiment, --tasks, --task-list and --scale then do not apply (docs/api.md)."""
     env_kwargs: str | None = None
@@ -121,11 +125,11 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
-        for name in ("intentional", "out", "task_list", "env", "rewards", "heads"):  # given but empty: no silent default
+        for name in ("intentional", "out", "task_list", "env", "rewards", "heads", "observe"):  # given but empty: no silent default
             if getattr(self, name) is not None and not str(getattr(self, name)).strip(" ,;"):
                 raise ValueError(f"--{name.replace('_', '-')} must not be empty")
         if self.env is not None:
-            for name in ("task_list", "scale", "observation"):
+            for name in ("task_list", "scale", "observation", "observe"):
                 if getattr(self, name) is not None:
                     raise ValueError(f"--{name.replace('_', '-')} is a playroom option; it does not apply with --env")
         elif self.env_kwargs is not None or self.rewards is not None or self.heads is not None:
@@ -248,6 +252,7 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
             tasks=task_list,
             intentional=config.intentional,
             observation=config.observation or "relative",
+            observed=None if config.observe is None else tuple(n.strip() for n in config.observe.split(",") if n.strip()),
         )
 
     return make_env

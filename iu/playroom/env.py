@@ -139,7 +139,7 @@ class PlayroomEnv(gymnasium.Env):
 
     def _build_spaces(self) -> None:
         c = self.config
-        n_rel = 2 * (len(c.blocks) + int(c.pad))
+        n_rel = 2 * len(c.observed_objects)
         # An object's centre and the fist's both lie within +-L/2, so relative positions
         # within +-L.
         low = [-c.side] * n_rel
@@ -164,7 +164,9 @@ class PlayroomEnv(gymnasium.Env):
             vidx += [s.block_qvel[colour], s.block_qvel[colour] + 1]
         self._vel_index = np.array(vidx, dtype=np.intp)
         self._full_obs = c.observation == "full"
-        self._n_rel = len(c.blocks) + int(c.pad)
+        # Each observed object's index in the flat xy list (fist, blocks in colour order, pad).
+        objects = ("fist",) + c.colours + (("pad",) if c.pad else ())
+        self._observed_index = [objects.index(name) for name in c.observed_objects]
         self._nsub = c.n_substeps
         self._speed = float(c.max_speed)
         self._qpos = self.data.qpos     # views into MjData: stable for the env's life
@@ -173,8 +175,7 @@ class PlayroomEnv(gymnasium.Env):
         # The relative observation as one generated expression over the flat xy list:
         # lambda xy: array((xy[2] - xy[0], xy[3] - xy[1], ...), float32), which is 2.5x faster
         # than building it with list slicing (the step's largest cost after the rewards).
-        terms = ", ".join(f"xy[{2 * i + k}] - xy[{k}]" for i in range(1, self._n_rel + 1)
-                          for k in (0, 1))
+        terms = ", ".join(f"xy[{2 * i + k}] - xy[{k}]" for i in self._observed_index for k in (0, 1))
         self._relative = eval(f"lambda xy: _array(({terms},), _float32)",  # noqa: S307
                               {"_array": np.array, "_float32": np.float32})
 

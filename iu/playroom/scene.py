@@ -126,6 +126,10 @@ class SceneConfig:
     timestep: float = 0.01
     episode_steps: int = 200
     observation: str = "relative"
+    # The objects whose fist-relative (x, y) the observation holds, in this order; None: every
+    # block in colour order, then the pad. Leaving a block out hides it from the agent only: it
+    # is still in the scene and in the tasks (a diagnostic of what the agent must attend to).
+    observed: tuple[str, ...] | None = None
     block_spacing: float = 0.20       # minimum distance between block centres at reset
     pad_clearance: float = 0.02       # at reset, block-pad distance >= eps_near + this
     eps_near: float = 0.15
@@ -169,7 +173,7 @@ class SceneConfig:
             options["blocks"] = _make_blocks(blocks, colours, per_block)
         elif per_block:
             options["blocks"] = tuple(dataclasses.replace(b, **per_block) for b in self.blocks)
-        for key in ("pad_position", "disable"):
+        for key in ("pad_position", "disable", "observed"):
             if options.get(key) is not None and not isinstance(options[key], str):
                 try:
                     options[key] = tuple(options[key])
@@ -193,7 +197,7 @@ class SceneConfig:
         """Plain data (lists, dicts, numbers, strings) for JSON; `from_dict` inverts it."""
         d = dataclasses.asdict(self)
         d["blocks"] = [dict(b) for b in d["blocks"]]
-        for key in ("pad_position", "disable"):
+        for key in ("pad_position", "disable", "observed"):
             d[key] = None if d[key] is None else list(d[key])
         return d
 
@@ -260,8 +264,15 @@ class SceneConfig:
         return props
 
     @property
+    def observed_objects(self) -> tuple[str, ...]:
+        """The objects in the relative observation, in its order (see `observed`)."""
+        if self.observed is None:
+            return self.colours + (("pad",) if self.pad else ())
+        return tuple(self.observed)
+
+    @property
     def obs_dim(self) -> int:
-        n = 2 * (len(self.blocks) + int(self.pad))
+        n = 2 * len(self.observed_objects)
         if self.observation == "full":
             n += 4 + 2 * len(self.blocks)
         return n
@@ -307,6 +318,13 @@ class SceneConfig:
         if self.observation not in OBSERVATIONS:
             raise ValueError(f"unknown observation {self.observation!r}; "
                              f"known: {', '.join(OBSERVATIONS)}")
+        if self.observed is not None:
+            known = self.colours + (("pad",) if self.pad else ())
+            names = self.observed if isinstance(self.observed, tuple) else ()
+            bad = [n for n in names if n not in known]
+            if not names or bad or len(set(names)) != len(names):
+                raise ValueError(f"observed must list distinct objects of this scene ({', '.join(known)}), "
+                                 f"at least one; got {self.observed!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; known: {', '.join(SOLVERS)}")
         if self.integrator not in INTEGRATORS:
