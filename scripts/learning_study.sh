@@ -29,7 +29,6 @@ case "$variant" in
   default-observe-red-blue) flags="--agent default --observe red,blue" ;;
   default-td3)           flags="--agent default --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-b256)          flags="--agent default --batch-size 256" ;;
-  default-sigma-0.5)     flags="--agent default --ou-sigma 0.5" ;;
   paper)                 flags="--agent paper" ;;
   td3hp)                 flags="--agent paper $td3hp" ;;
   td3hp-n5-clip)         flags="--agent paper $td3hp --n-step 5 --target-clip true" ;;
