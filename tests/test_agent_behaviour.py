@@ -83,20 +83,30 @@ def test_uniform_mixture_redraws_every_step():
 def test_segment_redraws_every_n_steps_and_resumes():
     s = make_schedule("segment", 4, 0, rng=0, steps=5)
     heads = _episode(s, np.zeros((40, 4)))
-    # Constant within each block of 5 steps; a redraw lands on another head 3/4 of the time.
+    # Constant within each block of 5 steps.
     for k in range(0, 40, 5):
         assert len(set(heads[k:k + 5])) == 1
-    counts = np.bincount([_episode(s, np.zeros((9, 4)))[5] for _ in range(800)], minlength=4)
-    assert counts.min() > 150
-    assert len(set(_episode(s, np.zeros((3, 4))))) == 1  # a new episode restarts the count
-    # steps 1 is the uniform mixture; a resumed schedule continues the same segment.
+    # At step 5 a fresh uniform draw: another head 3/4 of the time, each head about 1/4.
+    episodes = [_episode(s, np.zeros((9, 4))) for _ in range(800)]
+    assert 0.65 < np.mean([e[5] != e[0] for e in episodes]) < 0.85
+    assert np.bincount([e[5] for e in episodes], minlength=4).min() > 150
+    # A new episode restarts the count: after a 3-step episode, the next one's first 5 steps
+    # (not 2) follow its first head.
+    for _ in range(50):
+        _episode(s, np.zeros((3, 4)))
+        assert len(set(_episode(s, np.zeros((4, 4))))) == 1
+    # steps 1 is the uniform mixture.
     assert np.mean(np.diff(_episode(make_schedule("segment", 3, 0, rng=1, steps=1), np.zeros((600, 3)))) != 0) > 0.6
+    # A resumed schedule continues the same segment: the count and the generator travel.
     a = make_schedule("segment", 4, 0, rng=3, steps=7)
     _episode(a, np.zeros((10, 4)))
     b = make_schedule("segment", 4, 0, rng=4, steps=7)
     b.load_state_dict(a.state_dict())
-    rest = np.zeros((20, 4))
-    assert [a.step(r) for r in rest] == [b.step(r) for r in rest]
+    assert b.count == a.count == 3 and b.head == a.head
+    rest = np.zeros((60, 4))
+    ha, hb = [a.step(r) for r in rest], [b.step(r) for r in rest]
+    assert ha == hb and len(set(ha)) > 1
+    assert len(set(ha[:3])) == 1 and ha[3] == ha[4]  # the old segment ends after 4 more steps
     for bad in (0, 2.5, True):
         with pytest.raises(ValueError, match="steps >= 1"):
             make_schedule("segment", 4, 0, steps=bad)

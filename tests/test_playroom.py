@@ -149,9 +149,17 @@ def test_observed_objects_choose_and_order_the_relative_observation():
                                       .astype(np.float32))
         obs, _, _, _, info = env.step(np.array([0.7, -0.3], np.float32))
     assert "green" in env.positions() and info["rewards"].shape == (1,)
+    # "full" adds the fist's place and velocity and the observed blocks' velocities only.
     full = PlayroomEnv(blocks=2, observed=("blue",), observation="full")
-    assert full.reset(seed=0)[0].shape == (2 + 4 + 2 * 2,)
-    for bad in (("purple",), ("red", "red"), (), ("pad",)):
+    obs = full.reset(seed=0, options={"fist": (-0.3, 0.0), "red": (-0.15, 0.0), "blue": (0.2, 0.2)})[0]
+    assert obs.shape == full.observation_space.shape == (2 + 2 + 2 + 2,)
+    for _ in range(12):  # the fist runs into red, which moves; blue stays still
+        obs = full.step(np.array([1.0, 0.0], np.float32))[0]
+    sc = full.scene
+    assert np.linalg.norm(sc.block_velocity("red")) > 0.01
+    np.testing.assert_array_equal(obs, np.concatenate([sc.block_xy("blue") - sc.fist_xy(), sc.fist_xy(),
+                                                       sc.fist_velocity(), sc.block_velocity("blue")]).astype(np.float32))
+    for bad in (("purple",), ("red", "red"), (), ("pad",), "red"):
         with pytest.raises(ValueError, match="observed must list distinct objects of this scene"):
             PlayroomEnv(blocks=2, observed=bad)
 

@@ -145,8 +145,8 @@ class PlayroomEnv(gymnasium.Env):
         low = [-c.side] * n_rel
         high = [c.side] * n_rel
         if c.observation == "full":
-            low += [-c.half_side] * 2 + [-_INF] * (2 + 2 * len(c.blocks))
-            high += [c.half_side] * 2 + [_INF] * (2 + 2 * len(c.blocks))
+            low += [-c.half_side] * 2 + [-_INF] * (2 + 2 * len(c.observed_blocks))
+            high += [c.half_side] * 2 + [_INF] * (2 + 2 * len(c.observed_blocks))
         self.observation_space = spaces.Box(np.array(low, np.float32), np.array(high, np.float32),
                                             dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
@@ -160,7 +160,7 @@ class PlayroomEnv(gymnasium.Env):
         self._xy_index = np.array(idx, dtype=np.intp)
         self._pad_list = list(c.pad_xy) if c.pad else []
         vidx = list(s.fist_qvel)
-        for colour in c.colours:
+        for colour in c.observed_blocks:  # a hidden block's velocity is hidden too
             vidx += [s.block_qvel[colour], s.block_qvel[colour] + 1]
         self._vel_index = np.array(vidx, dtype=np.intp)
         self._full_obs = c.observation == "full"

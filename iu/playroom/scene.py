@@ -271,10 +271,15 @@ class SceneConfig:
         return tuple(self.observed)
 
     @property
+    def observed_blocks(self) -> tuple[str, ...]:
+        """The blocks among `observed_objects` (whose velocities the "full" observation holds)."""
+        return tuple(n for n in self.observed_objects if n != "pad")
+
+    @property
     def obs_dim(self) -> int:
         n = 2 * len(self.observed_objects)
         if self.observation == "full":
-            n += 4 + 2 * len(self.blocks)
+            n += 4 + 2 * len(self.observed_blocks)
         return n
 
     def centre_limit(self, i: int) -> float:
@@ -324,7 +329,7 @@ class SceneConfig:
             bad = [n for n in names if n not in known]
             if not names or bad or len(set(names)) != len(names):
                 raise ValueError(f"observed must list distinct objects of this scene ({', '.join(known)}), "
-                                 f"at least one; got {self.observed!r}")
+                                 f"at least one, as a sequence of names; got {self.observed!r}")
         if self.solver not in SOLVERS:
             raise ValueError(f"unknown solver {self.solver!r}; known: {', '.join(SOLVERS)}")
         if self.integrator not in INTEGRATORS:
