@@ -22,8 +22,6 @@ from pathlib import Path
 
 import numpy as np
 
-SATURATED = 3.0
-
 
 def measure(run_dir: Path, states: int, seed: int = 0) -> dict:
     """One row for `run_dir` (see the module's docstring)."""
@@ -38,6 +36,7 @@ def measure(run_dir: Path, states: int, seed: int = 0) -> dict:
     if not replay or not int(replay["size"]):
         raise ValueError(f"{run_dir}: its checkpoint holds no replay (trained with save_replay off?)")
     learner = run.learner
+    saturated_at = learner.SATURATED  # the metrics rows' actor_saturation threshold
     stored = np.asarray(replay["data"])[:int(replay["size"]), :learner.obs_dim]
     rows = np.random.default_rng(seed).choice(len(stored), min(states, len(stored)), replace=False)
     x = torch.from_numpy(learner._obs_array(stored[rows]))
@@ -45,7 +44,7 @@ def measure(run_dir: Path, states: int, seed: int = 0) -> dict:
         u = learner.state.actor.preactivations(x)  # (B, K, A)
     action = torch.tanh(u).requires_grad_(True)
     (grad,) = torch.autograd.grad(learner.state.critic(x, action).sum(), action)
-    saturated = u.abs() > SATURATED
+    saturated = u.abs() > saturated_at
     inward = saturated & (torch.sign(grad) != torch.sign(u))
 
     def stats(sel) -> dict:

@@ -187,20 +187,6 @@ class SwitchOnSuccess(Schedule):
         return self.head
 
 
-class Uniform(Schedule):
-    """A uniform mixture of the actors: a head drawn uniformly from all K at every step
-    (and at the episode's start). The OU noise process is not reset at a switch."""
-
-    name = "uniform"
-
-    def start_episode(self, obs=None, learner=None) -> int:
-        self.head = int(self.rng.integers(self.num_heads))
-        return self.head
-
-    def step(self, rewards: np.ndarray) -> int:
-        return self.start_episode()
-
-
 class Segment(Schedule):
     """SAC-X's uniform scheduler (Riedmiller et al. 2018): a head drawn uniformly from all K at
     the start of each episode and again every `steps` steps (default 40, five per 200-step
@@ -230,7 +216,18 @@ class Segment(Schedule):
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
-        self.count = int(state["count"])
+        self.count = int(state.get("count", 0))  # a uniform schedule's older checkpoint: always 0
+
+
+class Uniform(Segment):
+    """A uniform mixture of the actors: a head drawn uniformly from all K at every step
+    (and at the episode's start), the segment schedule with `steps` 1. The OU noise process is
+    not reset at a switch."""
+
+    name = "uniform"
+
+    def __init__(self, num_heads: int, intentional: int, rng=None):
+        super().__init__(num_heads, intentional, rng, steps=1)
 
 
 class Adaptive(Schedule):

@@ -165,8 +165,7 @@ class PlayroomEnv(gymnasium.Env):
         self._vel_index = np.array(vidx, dtype=np.intp)
         self._full_obs = c.observation == "full"
         # Each observed object's index in the flat xy list (fist, blocks in colour order, pad).
-        objects = ("fist",) + c.colours + (("pad",) if c.pad else ())
-        self._observed_index = [objects.index(name) for name in c.observed_objects]
+        self._observed_index = [c.object_names.index(name) for name in c.observed_objects]
         self._nsub = c.n_substeps
         self._speed = float(c.max_speed)
         self._qpos = self.data.qpos     # views into MjData: stable for the env's life

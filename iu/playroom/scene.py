@@ -267,7 +267,7 @@ class SceneConfig:
     def observed_objects(self) -> tuple[str, ...]:
         """The objects in the relative observation, in its order (see `observed`)."""
         if self.observed is None:
-            return self.colours + (("pad",) if self.pad else ())
+            return self.object_names[1:]
         return tuple(self.observed)
 
     @property
@@ -324,7 +324,7 @@ class SceneConfig:
             raise ValueError(f"unknown observation {self.observation!r}; "
                              f"known: {', '.join(OBSERVATIONS)}")
         if self.observed is not None:
-            known = self.colours + (("pad",) if self.pad else ())
+            known = self.object_names[1:]
             names = self.observed if isinstance(self.observed, tuple) else ()
             bad = [n for n in names if n not in known]
             if not names or bad or len(set(names)) != len(names):
