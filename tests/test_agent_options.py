@@ -525,3 +525,88 @@ def test_exploration_state_round_trips_and_reads_an_ou_only_state():
 def test_bad_options_name_the_field(field, value):
     with pytest.raises(ValueError, match=field):
         _small(**{field: value})
+
+
+# ---------------------------------------------------------------- per-head input masks (head_inputs "task")
+
+
+MASKS = torch.tensor([[1, 1, 0, 0, 0, 0], [1, 1, 1, 1, 0, 0], [0, 0, 1, 1, 0, 0], [1, 1, 0, 0, 0, 0],
+                      [1, 1, 1, 1, 1, 1]], dtype=torch.float32)  # 5 heads, 4 distinct masks, OBS = 6
+
+
+def _masked(**kw) -> AgentConfig:
+    return _small(head_inputs="task", **kw)
+
+
+@pytest.mark.parametrize("options", [{}, {"critic_form": "additive"}, {"n_step": 3, "target_clip": True},
+                                     {"preact_l2": 0.5}])
+def test_masked_learner_makes_the_per_head_reference_update(options):
+    """Head i's networks compute everything from obs * mask_i: the autograd learner's update
+    equals the per-head reference's (each head's torso run on its own masked input)."""
+    cfg = _masked(tau=0.05, reward_max=2.0, **options)
+    learner = make_learner(cfg, OBS, ACT, 5, seed=3, input_masks=MASKS)
+    assert isinstance(learner, AutogradLearner)
+    ref = ReferenceLearner(cfg, learner.state.actor, learner.state.critic)
+    for step in range(4):
+        batch = _batch(16, 5, seed=step, steps=options.get("n_step", 1) > 1)
+        m, m_ref = learner.update(batch), ref.update(batch)
+        assert m["critic_loss"] == pytest.approx(m_ref["critic_loss"], rel=1e-5)
+        assert m["actor_loss"] == pytest.approx(m_ref["actor_loss"], rel=1e-5, abs=1e-7)
+    s = learner.state
+    for a, b in ((s.actor, ref.actor), (s.critic, ref.critic), (s.target_actor, ref.target_actor),
+                 (s.target_critic, ref.target_critic)):
+        assert _max_diff(_params(a), _params(b)) < 1e-5
+
+
+def test_a_masked_head_ignores_the_columns_its_mask_drops_in_every_path():
+    from iu.agent.reference import actor_forward, critic_forward
+
+    learner = make_learner(_masked(), OBS, ACT, 5, seed=1, input_masks=MASKS)
+    s = learner.state
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(7, OBS, generator=g)
+    moved = obs.clone()
+    moved[:, 4:] += 3.0  # columns that only head 4 reads
+    with torch.no_grad():
+        for x in (obs, moved):
+            torch.testing.assert_close(s.actor(x), actor_forward(s.actor, x))
+            a = torch.rand(7, 5, ACT, generator=g) * 2 - 1
+            torch.testing.assert_close(s.critic(x, a), critic_forward(s.critic, x, a))
+            torch.testing.assert_close(s.critic(x, a[:, 0]), critic_forward(s.critic, x, a[:, 0]))
+        a_obs, a_moved = s.actor(obs), s.actor(moved)
+        assert torch.equal(a_obs[:, :4], a_moved[:, :4]) and not torch.allclose(a_obs[:, 4], a_moved[:, 4])
+        q_obs, q_moved = s.critic(obs, a_obs), s.critic(moved, a_obs)
+        assert torch.equal(q_obs[:, :4], q_moved[:, :4]) and not torch.allclose(q_obs[:, 4], q_moved[:, 4])
+    # Acting: one row (the NumPy path), one head for many rows, mixed heads; each the head's column.
+    x = obs.numpy()
+    want = actor_forward(s.actor, obs).detach().numpy()
+    for h in range(5):
+        np.testing.assert_allclose(learner.act(x[:1], h), want[:1, h], atol=1e-6)
+        np.testing.assert_allclose(learner.act(x, h), want[:, h], atol=1e-6)
+    heads = np.array([0, 4, 2, 2, 1, 3, 4])
+    np.testing.assert_allclose(learner.act(x, heads), want[np.arange(7), heads], atol=1e-6)
+
+
+def test_masks_are_required_checked_and_kept_in_checkpoints():
+    with pytest.raises(ValueError, match="input_masks"):
+        make_learner(_masked(), OBS, ACT, 5)
+    with pytest.raises(ValueError, match="input_masks"):
+        make_learner(_small(), OBS, ACT, 5, input_masks=MASKS)
+    with pytest.raises(ValueError, match=r"\(5, 6\)"):
+        make_learner(_masked(), OBS, ACT, 5, input_masks=MASKS[:, :4])
+    with pytest.raises(ValueError, match="0 and 1"):
+        make_learner(_masked(), OBS, ACT, 5, input_masks=MASKS * 2)
+    with pytest.raises(ValueError, match="fast"):
+        _masked(learner="fast")
+    assert resolve_learner(_masked()) == "autograd"
+    a = make_learner(_masked(), OBS, ACT, 5, seed=0, input_masks=MASKS)
+    a.update(_batch(16, 5))
+    b = make_learner(_masked(), OBS, ACT, 5, seed=9, input_masks=MASKS)
+    b.load_state_dict(copy.deepcopy(a.state_dict()))
+    x = np.random.default_rng(0).normal(size=(4, OBS)).astype(np.float32)
+    np.testing.assert_array_equal(a.act(x, np.arange(4)), b.act(x, np.arange(4)))
+    other = MASKS.clone()
+    other[0, 2] = 1
+    for wrong in (make_learner(_masked(), OBS, ACT, 5, input_masks=other), make_learner(_small(), OBS, ACT, 5)):
+        with pytest.raises(ValueError, match="masks"):
+            wrong.load_state_dict(a.state_dict())

@@ -187,6 +187,7 @@ def test_the_heads_of_a_foreign_env_learn_from_one_stream(tmp_path):
     (["--env", POINT, "--scale", "1.5"], "--scale is a playroom option"),
     (["--env", POINT, "--observation", "full"], "--observation is a playroom option"),
     (["--env", POINT, "--observe", "red"], "--observe is a playroom option"),
+    (["--env", POINT, "--head-inputs", "task"], "--head-inputs task is a playroom option"),
     (["--env", POINT, "--heads", " , "], "--heads must not be empty"),
     (["--env", POINT, "--heads", "goal1", "--intentional", "goal2"], "'goal2' is not among --heads goal1"),
     (["--env", POINT, "--intentional", "goal7"], "'goal7' is not a head"),

@@ -137,6 +137,21 @@ def test_full_observation():
     assert np.allclose(s.fist_velocity(), [0.5, 0.25], atol=0.02)   # max speed 0.5 m/s
 
 
+def test_task_input_masks_keep_the_columns_of_the_objects_each_task_names():
+    env = PlayroomEnv(blocks=3, pad=True, observed=("pad", "red", "green"), observation="full",
+                      tasks=["near(red, blue)", "near(fist, green)", "gather_to_pad", "near(fist, cube)"])
+    # columns: pad, red, green (relative), fist xy, fist velocity, red and green velocities
+    assert env.observation_objects() == ["pad", "pad", "red", "red", "green", "green", None, None, None, None,
+                                         "red", "red", "green", "green"]
+    np.testing.assert_array_equal(env.task_input_masks(), [
+        [0, 0, 1, 1, 0, 0, 1, 1, 1, 1, 1, 1, 0, 0],  # red (blue is not observed)
+        [0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 0, 0, 1, 1],  # green
+        [1] * 14,                                    # every block and the pad
+        [0, 0, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1, 1],  # every cube: red and green here
+    ])
+    assert env.task_input_masks().shape == (4, env.observation_space.shape[0])
+
+
 def test_observed_objects_choose_and_order_the_relative_observation():
     """`observed` keeps only the named objects' fist-relative positions, in its order; the hidden
     block is still simulated and still in the tasks."""

@@ -107,6 +107,16 @@ def test_combined_properties_select_objects_having_all():
     assert ev("north(cube, red)", pos, props) == 0.0
 
 
+def test_objects_are_those_that_the_terms_select():
+    props = {"fist": ["fist"], "a": ["red", "cube"], "b": ["red", "sphere"], "c": ["blue", "cube"], "pad": ["pad"]}
+    names = ["fist", "a", "b", "c", "pad"]
+    assert parse("near(red+cube, blue)").objects(names, props) == ["a", "c"]
+    assert parse("far(fist, red) & near(cube, pad)").objects(names, props) == ["fist", "a", "b", "c", "pad"]
+    assert parse("gather_to_pad").objects(["fist", "red", "blue", "green", "pad"]) == ["red", "blue", "green", "pad"]
+    with pytest.raises(ValueError, match="no object in the scene has property 'green'"):
+        parse("near(green, pad)").objects(names, props)
+
+
 def test_default_properties_are_object_names_and_aliases():
     pos = {"fist": (0.0, 0.0), "goal": (0.05, 0.0)}
     assert ev("near(fist, pad)", pos) == 1.0

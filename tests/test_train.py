@@ -6,6 +6,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 
@@ -261,6 +262,21 @@ def test_the_full_observation_reaches_the_playroom_and_the_run_folder(tmp_path):
     assert loaded.make_env().observation_space.shape == (12,) and loaded.learner.obs_dim == 12
     with pytest.raises(ValueError, match="observation"):
         train(tiny(tmp_path / "bad", observation="pixels"), progress=False)
+
+
+def test_task_head_inputs_train_resume_and_reload_with_the_playroom_masks(tmp_path):
+    """head_inputs "task": the run trains with the autograd learner on the playroom's masks,
+    resumes to the same metrics as an uninterrupted run, and loads back with those masks."""
+    agent = AgentConfig(warmup=100, replay_size=5_000, head_inputs="task")
+    whole = train(tiny(tmp_path / "whole", agent=agent), progress=False)
+    part = tiny(tmp_path / "part", agent=agent, steps=400)
+    train(part, progress=False)
+    train(dataclasses.replace(part, steps=800), resume=True, progress=False)
+    assert comparable(read_metrics(whole)) == comparable(read_metrics(tmp_path / "part"))
+    loaded = load_run(whole)
+    assert loaded.learner.kind == "autograd"
+    np.testing.assert_array_equal(loaded.learner.state.actor.input_masks.numpy(),
+                                  loaded.make_env().task_input_masks())
 
 
 def test_observe_hides_a_block_from_training_and_from_a_reloaded_run(tmp_path):

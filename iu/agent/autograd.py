@@ -29,15 +29,16 @@ def resolve_learner(config: AgentConfig) -> str:
 
 
 def make_learner(config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0,
-                 announce: bool = False) -> Learner:
+                 announce: bool = False, input_masks=None) -> Learner:
     """The learner `resolve_learner(config)` names; with `announce`, one line on stderr when
-    "auto" falls back to autograd (and why)."""
+    "auto" falls back to autograd (and why). `input_masks` (num_heads, obs_dim): the per-head
+    input masks that `head_inputs` "task" needs."""
     kind = resolve_learner(config)
     if announce and config.learner == "auto" and kind == "autograd":
         print(f"iu: the fast learner does not implement {', '.join(config.fast_path_gaps())}; "
               f"training with the autograd learner", file=sys.stderr)
     cls = AutogradLearner if kind == "autograd" else Learner
-    return cls(config, obs_dim, action_dim, num_heads, seed=seed)
+    return cls(config, obs_dim, action_dim, num_heads, seed=seed, input_masks=input_masks)
 
 
 class AutogradLearner(Learner):
@@ -51,13 +52,14 @@ class AutogradLearner(Learner):
 
     kind = "autograd"
 
-    def __init__(self, config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0):
-        super().__init__(config, obs_dim, action_dim, num_heads, seed=seed)
+    def __init__(self, config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0,
+                 input_masks=None):
+        super().__init__(config, obs_dim, action_dim, num_heads, seed=seed, input_masks=input_masks)
         self.critic2 = self.target_critic2 = self.critic2_opt = None
         if config.twin_critics:
             gen = torch.Generator().manual_seed(int(seed) + 7919)  # its own initialisation
             self.critic2 = Critic(obs_dim, action_dim, num_heads, config.critic_hidden, config.critic_form,
-                                  generator=gen).to(self.device)
+                                  generator=gen, input_masks=self.input_masks).to(self.device)
             self.target_critic2 = copy.deepcopy(self.critic2)
             for p in self.target_critic2.parameters():
                 p.requires_grad_(False)

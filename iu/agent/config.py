@@ -9,6 +9,7 @@ import math
 CRITIC_FORMS = ("preactivation", "additive")
 PRECISIONS = ("auto", "float32", "bfloat16")
 LEARNERS = ("auto", "fast", "autograd")
+HEAD_INPUTS = ("all", "task")
 EXPLORATIONS = ("ou", "gaussian")
 AUTO_BFLOAT16_MIN_HEADS = 6
 """"auto" runs bfloat16 from this many heads on a CPU with bf16 matmul instructions. Measured on
@@ -224,6 +225,13 @@ class AgentConfig:
     obs_norm_clip: float = 5.0
     """The bound of a normalised observation."""
 
+    head_inputs: str = "all"
+    """What each head's networks read: "all", the whole observation (the paper's), or "task", only
+    the columns of the objects that its task names (near(red, blue): red's and blue's, not
+    green's). The shared layers' weights stay shared; they run once per distinct set of columns.
+    Needs an environment that maps tasks to columns (the playroom does) and the autograd
+    learner."""
+
     learner: str = "auto"
     """Which learner computes the updates: "fast" (hand-written backward passes and C kernels),
     "autograd" (the same losses through plain PyTorch autograd, batched over heads: every
@@ -240,6 +248,8 @@ class AgentConfig:
             gaps.append("target_noise")
         if self.actor_delay > 1:
             gaps.append("actor_delay")
+        if self.head_inputs != "all":
+            gaps.append("head_inputs")
         return gaps
 
     def __post_init__(self) -> None:
@@ -285,7 +295,7 @@ class AgentConfig:
         if self.reward_min > self.reward_max:
             raise ValueError(f"AgentConfig.reward_min ({self.reward_min}) must not exceed "
                              f"reward_max ({self.reward_max})")
-        for name, allowed in (("learner", LEARNERS), ("exploration", EXPLORATIONS), ("preset", tuple(AGENT_PRESETS))):
+        for name, allowed in (("learner", LEARNERS), ("head_inputs", HEAD_INPUTS), ("exploration", EXPLORATIONS), ("preset", tuple(AGENT_PRESETS))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"AgentConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         number("obs_norm_clip", 0.0, math.inf, True, True)

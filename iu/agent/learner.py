@@ -242,7 +242,8 @@ class Learner:
 
     kind = "fast"
 
-    def __init__(self, config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0):
+    def __init__(self, config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0,
+                 input_masks: np.ndarray | torch.Tensor | None = None):
         for name, v in (("obs_dim", obs_dim), ("action_dim", action_dim), ("num_heads", num_heads)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"Learner {name} must be a positive integer, got {v!r}")
@@ -250,10 +251,19 @@ class Learner:
         self.config = config
         self.obs_dim, self.action_dim, self.num_heads = int(obs_dim), int(action_dim), int(num_heads)
         self.device = torch.device(config.device)
+        if (config.head_inputs == "task") != (input_masks is not None):
+            raise ValueError("a learner with head_inputs 'task' needs input_masks (each head's observation "
+                             "columns; the environment's task_input_masks()), and only such a learner takes them")
+        if input_masks is not None and type(self) is Learner:
+            raise ValueError("the fast learner has no per-head input masks; use the autograd learner")
+        self.input_masks = input_masks  # as given: the autograd learner's second critic reads it
         gen = torch.Generator().manual_seed(int(seed))
-        actor = Actor(obs_dim, action_dim, num_heads, config.actor_hidden, generator=gen).to(self.device)
+        actor = Actor(obs_dim, action_dim, num_heads, config.actor_hidden, generator=gen,
+                      input_masks=input_masks).to(self.device)
         critic = Critic(obs_dim, action_dim, num_heads, config.critic_hidden, config.critic_form,
-                        generator=gen).to(self.device)
+                        generator=gen, input_masks=input_masks).to(self.device)
+        # NumPy copy of the actor's masks for `_act_one`.
+        self._mask_array = None if input_masks is None else actor.input_masks.cpu().numpy()
         self.precision = resolve_precision(config.precision, self.num_heads, config.device)
         # Running observation statistics (AgentConfig.obs_norm), or None: `observe` feeds them.
         self.obs_norm = ObservationNormaliser(obs_dim, config.obs_norm_clip) if config.obs_norm else None
@@ -395,7 +405,7 @@ class Learner:
             h = int(heads)
             self._check_head(h)
             # One head for all rows: that head's slices of the stacked weights, no gather.
-            h2 = actor.torso(x)
+            h2 = actor.torso(x if actor.input_masks is None else x * actor.input_masks[h])
             h3 = torch.tanh(torch.nn.functional.linear(h2, actor.w3[h], actor.b3[h]))
             a = torch.tanh(torch.nn.functional.linear(h3, actor.w4[h], actor.b4[h]))
         else:
@@ -436,7 +446,7 @@ class Learner:
             self._actor_arrays = tuple(getattr(actor, name).detach().numpy()
                                        for name in ("w1", "b1", "w2", "b2", "w3", "b3", "w4", "b4"))
         w1, b1, w2, b2, w3, b3, w4, b4 = self._actor_arrays
-        h1 = np.tanh(w1 @ x[0] + b1)
+        h1 = np.tanh(w1 @ (x[0] if self._mask_array is None else x[0] * self._mask_array[h]) + b1)
         h2 = np.tanh(w2 @ h1 + b2)
         h3 = np.tanh(w3[h] @ h2 + b3[h])
         return np.tanh(w4[h] @ h3 + b4[h])[None]
@@ -474,6 +484,12 @@ class Learner:
             raise ValueError(f"Learner state is for (obs_dim, action_dim, num_heads) = {sizes}, "
                              f"this learner has {(self.obs_dim, self.action_dim, self.num_heads)}")
         s = self.state
+        saved_masks = state["actor"].get("input_masks")
+        mine = s.actor.input_masks
+        if (saved_masks is None) != (mine is None) or (
+                mine is not None and not torch.equal(saved_masks.to(mine), mine)):
+            raise ValueError("Learner state was trained with other per-head input masks (head_inputs) "
+                             "than this learner has")
         for name in ("actor", "critic", "target_actor", "target_critic", "actor_opt", "critic_opt"):
             getattr(s, name).load_state_dict(state[name])
         self._actor_step.reset()  # the optimisers' state tensors were replaced

@@ -29,12 +29,59 @@ def _uniform(shape: tuple[int, ...], bound: float, generator: torch.Generator | 
     return nn.Parameter(u.mul_(2.0 * bound).sub_(bound))
 
 
+def _register_input_masks(module: nn.Module, input_masks: torch.Tensor | None, num_heads: int, obs_dim: int) -> None:
+    """Per-head input masks (AgentConfig.head_inputs "task"): head i reads `obs * input_masks[i]`.
+    Buffers `input_masks` (K, D) (None: every head reads the whole observation), and, derived
+    from it, `mask_groups` (M, D), its distinct rows, and `head_group` (K,), each head's row of
+    `mask_groups`: the shared layers run once per distinct mask (M <= K), not once per head."""
+    groups = group_of = None
+    if input_masks is not None:
+        input_masks = torch.as_tensor(input_masks, dtype=torch.float32)
+        if input_masks.shape != (num_heads, obs_dim) or not ((input_masks == 0) | (input_masks == 1)).all():
+            raise ValueError(f"input_masks must be a (num_heads, obs_dim) = ({num_heads}, {obs_dim}) array of 0 "
+                             f"and 1, got shape {tuple(input_masks.shape)} with values "
+                             f"{sorted(set(input_masks.flatten().tolist()))[:5]}")
+        groups, group_of = torch.unique(input_masks, dim=0, return_inverse=True)
+        order = torch.sort(group_of, stable=True).indices
+        module.group_sizes = torch.bincount(group_of, minlength=groups.shape[0]).tolist()
+    module.register_buffer("input_masks", input_masks)
+    module.register_buffer("mask_groups", groups, persistent=False)
+    module.register_buffer("head_group", group_of, persistent=False)
+    # The heads sorted by group (`group_order`) and back (`head_position`): each group's heads
+    # are then one contiguous slice of the stacked weights, computed by the fast per-head part.
+    module.register_buffer("group_order", None if input_masks is None else order, persistent=False)
+    module.register_buffer("head_position", None if input_masks is None else torch.argsort(order), persistent=False)
+
+
+def _per_head_inputs(module: nn.Module, obs: torch.Tensor) -> torch.Tensor:
+    """`obs` (B, D) under each distinct mask, (M, B, D)."""
+    return obs.unsqueeze(0) * module.mask_groups.unsqueeze(1)
+
+
+def _group_split(module: nn.Module, *tensors: torch.Tensor, dim: int = 0) -> list[tuple[torch.Tensor, ...]]:
+    """Each tensor's head axis (`dim`) put in group order and split into the groups' slices:
+    one tuple of slices per group. (One gather and a split, whose backward passes are one
+    scatter and one concatenation.)"""
+    parts = [torch.split(t.index_select(dim, module.group_order), module.group_sizes, dim) for t in tensors]
+    return list(zip(*parts))
+
+
+def _check_unmasked(module: nn.Module, what: str) -> None:
+    if module.input_masks is not None:
+        raise RuntimeError(f"{what} is the fast learner's pass, which has no per-head input masks "
+                           "(AgentConfig.head_inputs 'task' trains with the autograd learner)")
+
+
 class Actor(nn.Module):
     """`mu_i(s)` for K heads: shared `tanh(W1 s + b1)`, `tanh(W2 . + b2)`, then per head
-    `tanh(W3_i . + b3_i)` and `tanh(W4_i . + b4_i)` (the action, in [-1, 1])."""
+    `tanh(W3_i . + b3_i)` and `tanh(W4_i . + b4_i)` (the action, in [-1, 1]).
+
+    With `input_masks` (K, obs_dim) of 0 and 1, head i computes all of that from
+    `s * input_masks[i]`: the shared layers' weights are still shared, but each head's features
+    see only the observation columns its mask keeps (plain autograd operations only)."""
 
     def __init__(self, obs_dim: int, action_dim: int, num_heads: int, hidden: int = 200,
-                 generator: torch.Generator | None = None):
+                 generator: torch.Generator | None = None, input_masks: torch.Tensor | None = None):
         super().__init__()
         if min(obs_dim, action_dim, num_heads, hidden) < 1:
             raise ValueError("Actor sizes must be positive")
@@ -49,6 +96,7 @@ class Actor(nn.Module):
         self.b3 = _uniform((K, H), b_h, generator)
         self.w4 = _uniform((K, A, H), FINAL_INIT, generator)
         self.b4 = _uniform((K, A), FINAL_INIT, generator)
+        _register_input_masks(self, input_masks, K, obs_dim)
         # The dtype of the per-head layer-3 products in `forward` (the update's largest matmuls):
         # torch.bfloat16 runs them on bf16 copies of W3 and h2 (AMX on CPUs that have it), with
         # the parameters, gradients and every other operation in float32 (AgentConfig.precision).
@@ -59,8 +107,20 @@ class Actor(nn.Module):
         h1 = torch.tanh(F.linear(obs, self.w1, self.b1))
         return torch.tanh(F.linear(h1, self.w2, self.b2))
 
+    def _masked_preactivations(self, obs: torch.Tensor) -> torch.Tensor:
+        """The pre-tanh outputs with per-head input masks, head-major (K, B, A) (in plain
+        operations, as `preactivations`)."""
+        h2 = self.torso(_per_head_inputs(self, obs))[self.head_group]  # (K, B, H)
+        h3 = torch.tanh(torch.baddbmm(self.b3.unsqueeze(1), h2, self.w3.transpose(1, 2)))
+        return torch.baddbmm(self.b4.unsqueeze(1), h3, self.w4.transpose(1, 2))
+
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Actions of every head, (B, K, A) (a permuted view of a head-major (K, A, B) tensor)."""
+        if self.input_masks is not None:
+            h2 = self.torso(_per_head_inputs(self, obs))  # (M, B, H): one torso pass per mask
+            parts = [_ActorHeads.apply(h2[g], *weights, self.matmul_dtype)
+                     for g, weights in enumerate(_group_split(self, self.w3, self.b3, self.w4, self.b4))]
+            return torch.cat(parts, 0).index_select(0, self.head_position).permute(2, 0, 1)
         actions = _ActorHeads.apply(self.torso(obs), self.w3, self.b3, self.w4, self.b4, self.matmul_dtype)
         return actions.permute(2, 0, 1)
 
@@ -69,6 +129,7 @@ class Actor(nn.Module):
         """`forward` without autograd, for `backward`: the actions (B, K, A) and what
         `backward` reads. `w3_lowp`: a copy of W3 in `matmul_dtype` kept current by the caller
         (the learner's bf16 shadow), used instead of converting W3. Call under `torch.no_grad()`."""
+        _check_unmasked(self, "Actor.forward_train")
         h1 = torch.addmm(self.b1, obs, self.w1.t()).tanh_()
         h2 = torch.addmm(self.b2, h1, self.w2.t()).tanh_()
         act, heads = actor_heads_forward(h2, self.w3, self.b3, self.w4, self.b4, self.matmul_dtype, w3_lowp)
@@ -77,6 +138,8 @@ class Actor(nn.Module):
     def preactivations(self, obs: torch.Tensor) -> torch.Tensor:
         """The heads' pre-tanh outputs `u_i(s)` (`mu_i = tanh(u_i)`), (B, K, A), in plain autograd
         operations (the learners' pre-activation penalty, AgentConfig.preact_l2)."""
+        if self.input_masks is not None:
+            return self._masked_preactivations(obs).permute(1, 0, 2)
         h3 = torch.tanh(torch.einsum("khj,bj->bkh", self.w3, self.torso(obs)) + self.b3)
         return torch.einsum("kah,bkh->bka", self.w4, h3) + self.b4
 
@@ -110,7 +173,7 @@ class Actor(nn.Module):
         heads are computed and each row's head picked out instead."""
         K, H = self.num_heads, self.hidden
         N = heads.shape[0]
-        h2 = self.torso(obs)
+        h2 = self.torso(obs if self.input_masks is None else obs * self.input_masks[heads])
         sorted_heads, order = torch.sort(heads, stable=True)
         groups, group_of, counts = torch.unique_consecutive(sorted_heads, return_inverse=True, return_counts=True)
         U, m = groups.shape[0], int(counts.max())
@@ -138,10 +201,13 @@ class Critic(nn.Module):
       the second layer);
     - "additive": `Q_i = v_i . (tanh(W2 h1 + b2) + tanh(U_i a_i + c_i)) + d_i` (the paper's
       figure literally; `U_i` is its own layer of fan-in A).
+
+    `input_masks`: as the Actor's, head i's Q is computed from `s * input_masks[i]`.
     """
 
     def __init__(self, obs_dim: int, action_dim: int, num_heads: int, hidden: int = 400,
-                 form: str = "preactivation", generator: torch.Generator | None = None):
+                 form: str = "preactivation", generator: torch.Generator | None = None,
+                 input_masks: torch.Tensor | None = None):
         super().__init__()
         if form not in ("preactivation", "additive"):
             raise ValueError(f"Critic form must be 'preactivation' or 'additive', got {form!r}")
@@ -167,6 +233,7 @@ class Critic(nn.Module):
             self.c = _uniform((K, H), b_a, generator)
         self.v = _uniform((K, H), FINAL_INIT, generator)
         self.d = _uniform((K,), FINAL_INIT, generator)
+        _register_input_masks(self, input_masks, K, obs_dim)
 
     def weight_matrices(self) -> list[nn.Parameter]:
         """The parameters under L2 weight decay (weights, not biases)."""
@@ -187,11 +254,26 @@ class Critic(nn.Module):
 
     def forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q of every head, (B, K); `action` is (B, A) or (B, K, A)."""
+        if self.input_masks is not None:
+            return self._masked_forward(obs, action)
         return self.heads(self.trunk(obs), action)
+
+    def _masked_forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
+        """`forward` with per-head input masks: the trunk once per mask, then each group's
+        heads through the per-head part on their own trunk."""
+        z = self.trunk(_per_head_inputs(self, obs))  # (M, B, H)
+        heads = _group_split(self, self.u, self.c, self.v, self.d)
+        actions = [action] * len(heads) if action.dim() == 2 else \
+            [a for a, in _group_split(self, action, dim=1)]
+        additive = self.form == "additive"
+        parts = [_CriticHeads.apply(z[g], a, u, c, v, d, additive)
+                 for g, (a, (u, c, v, d)) in enumerate(zip(actions, heads))]
+        return torch.cat(parts, 1).index_select(1, self.head_position)
 
     def _trunk_train(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """`trunk` without autograd: (h1, z), both (B, H). In the pre-activation form z is the
         transposed view of an (H, B) product, the layout the per-head part reads (no copy)."""
+        _check_unmasked(self, "Critic's training pass")
         h1 = torch.addmm(self.b1, obs, self.w1.t()).tanh_()
         if self.form == "preactivation":
             return h1, torch.mm(self.w2, h1.t()).t()

@@ -23,12 +23,21 @@ def actor_forward(actor: Actor, obs: torch.Tensor) -> torch.Tensor:
     return torch.tanh(actor_preactivations(actor, obs))
 
 
+def _head_inputs(net, obs: torch.Tensor) -> list[torch.Tensor]:
+    """What each head reads: the observation (one object for all heads), or with input masks,
+    the observation times head i's mask."""
+    if net.input_masks is None:
+        return [obs] * net.num_heads
+    return [obs * net.input_masks[i] for i in range(net.num_heads)]
+
+
 def actor_preactivations(actor: Actor, obs: torch.Tensor) -> torch.Tensor:
     """The pre-tanh outputs u_i(s), (B, K, A), head by head."""
-    h1 = torch.tanh(F.linear(obs, actor.w1, actor.b1))
-    h2 = torch.tanh(F.linear(h1, actor.w2, actor.b2))
-    outs = []
-    for i in range(actor.num_heads):
+    outs, torso = [], {}
+    for i, x in enumerate(_head_inputs(actor, obs)):
+        if id(x) not in torso:  # the shared layers once per distinct input
+            torso[id(x)] = torch.tanh(F.linear(torch.tanh(F.linear(x, actor.w1, actor.b1)), actor.w2, actor.b2))
+        h2 = torso[id(x)]
         h3 = torch.tanh(F.linear(h2, actor.w3[i], actor.b3[i]))
         outs.append(F.linear(h3, actor.w4[i], actor.b4[i]))
     return torch.stack(outs, dim=1)
@@ -36,9 +45,11 @@ def actor_preactivations(actor: Actor, obs: torch.Tensor) -> torch.Tensor:
 
 def critic_forward(critic: Critic, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
     """(B, K), head by head; `action` (B, A) for every head or (B, K, A) one per head."""
-    h1 = torch.tanh(F.linear(obs, critic.w1, critic.b1))
-    qs = []
-    for i in range(critic.num_heads):
+    qs, first = [], {}
+    for i, x in enumerate(_head_inputs(critic, obs)):
+        if id(x) not in first:
+            first[id(x)] = torch.tanh(F.linear(x, critic.w1, critic.b1))
+        h1 = first[id(x)]
         a = action if action.dim() == 2 else action[:, i]
         if critic.form == "preactivation":
             h = torch.tanh(F.linear(h1, critic.w2) + F.linear(a, critic.u[i], critic.c[i]))

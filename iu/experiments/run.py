@@ -10,7 +10,8 @@ import numpy as np
 
 from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint, read_json
 from iu.experiments.files import check_run_config
-from iu.experiments.train import CONFIG_NAME, METRICS_NAME, TrainConfig, load_run_config, make_env_factory, read_metrics_file
+from iu.experiments.train import (CONFIG_NAME, METRICS_NAME, TrainConfig, head_input_masks, load_run_config,
+                                  make_env_factory, read_metrics_file)
 
 
 @dataclass
@@ -54,7 +55,7 @@ def load_run(path: str | Path) -> LoadedRun:
         agent = dataclasses.replace(agent, device="cpu")
     learner = make_learner(
         agent, env.observation_space.shape[0], env.action_space.shape[0], len(task_names),
-        seed=config.seed,
+        seed=config.seed, input_masks=head_input_masks(agent, env),
     )
     learner.load_state_dict(ckpt["learner"])
     return LoadedRun(path, config, task_names, intentional, learner, ckpt["step"], make_env)

@@ -132,6 +132,8 @@ class TrainConfig:
             for name in ("task_list", "scale", "observation", "observe"):
                 if getattr(self, name) is not None:
                     raise ValueError(f"--{name.replace('_', '-')} is a playroom option; it does not apply with --env")
+            if self.agent.head_inputs != "all":  # only the playroom maps its tasks to observation columns
+                raise ValueError(f"--head-inputs {self.agent.head_inputs} is a playroom option; it does not apply with --env")
         elif self.env_kwargs is not None or self.rewards is not None or self.heads is not None:
             raise ValueError("--env-kwargs, --rewards and --heads go with --env")
         experiment = presets.get(self.experiment)
@@ -258,6 +260,19 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
     return make_env
 
 
+def head_input_masks(agent: AgentConfig, env) -> np.ndarray | None:
+    """The per-head input masks that `agent.head_inputs` asks of `env` (None for "all"): its
+    `task_input_masks()`, (K, obs_dim) of 0 and 1, which the playroom has."""
+    if agent.head_inputs == "all":
+        return None
+    masks = getattr(env, "task_input_masks", None)
+    if masks is None:
+        raise ValueError(f"--head-inputs {agent.head_inputs} needs an environment that says which observation "
+                         f"columns each task reads (a task_input_masks() method, as the playroom's); "
+                         f"{type(env).__name__} has none")
+    return masks()
+
+
 RUN_FACTS = ("task_names", "intentional_index")  # written beside the config, derived from it
 
 
@@ -325,7 +340,8 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
     action_dim = env.action_space.shape[0]
     agent_cfg = config.agent
 
-    learner = make_learner(agent_cfg, obs_dim, action_dim, num_heads, seed=config.seed)
+    learner = make_learner(agent_cfg, obs_dim, action_dim, num_heads, seed=config.seed,
+                           input_masks=head_input_masks(agent_cfg, env))
     # Preallocated at full size; its pages are only touched as it fills.
     replay = ReplayBuffer(
         agent_cfg.replay_size, obs_dim, action_dim, num_heads, seed=config.seed, device=agent_cfg.device,

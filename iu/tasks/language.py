@@ -257,6 +257,17 @@ class Task:
         """Every property the task mentions."""
         return frozenset(p for atom in self.atoms for p in atom.a + atom.b)
 
+    def objects(self, names, properties: Mapping | None = None) -> list[str]:
+        """The objects (in `names` order) that the task's terms select, so those whose positions
+        its reward reads; `properties` as in `evaluate`. Raises ValueError if an argument selects
+        no object."""
+        names = list(names)
+        props = _check_properties(properties, names)
+        chosen = set()
+        for atom in self.atoms:
+            chosen.update(_select(atom.a, names, props, self, atom), _select(atom.b, names, props, self, atom))
+        return [n for n in names if n in chosen]
+
     def evaluate(
         self,
         positions: Mapping,
