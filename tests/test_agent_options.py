@@ -559,9 +559,9 @@ def test_masked_learner_makes_the_per_head_reference_update(options):
 
 
 def test_a_masked_head_ignores_the_columns_its_mask_drops_in_every_path():
-    from iu.agent.reference import actor_forward, critic_forward
+    from iu.agent.reference import actor_forward, actor_preactivations, critic_forward
 
-    learner = make_learner(_masked(), OBS, ACT, 5, seed=1, input_masks=MASKS)
+    learner = make_learner(_masked(**TD3), OBS, ACT, 5, seed=1, input_masks=MASKS)
     s = learner.state
     g = torch.Generator().manual_seed(0)
     obs = torch.randn(7, OBS, generator=g)
@@ -575,8 +575,14 @@ def test_a_masked_head_ignores_the_columns_its_mask_drops_in_every_path():
             torch.testing.assert_close(s.critic(x, a[:, 0]), critic_forward(s.critic, x, a[:, 0]))
         a_obs, a_moved = s.actor(obs), s.actor(moved)
         assert torch.equal(a_obs[:, :4], a_moved[:, :4]) and not torch.allclose(a_obs[:, 4], a_moved[:, 4])
-        q_obs, q_moved = s.critic(obs, a_obs), s.critic(moved, a_obs)
-        assert torch.equal(q_obs[:, :4], q_moved[:, :4]) and not torch.allclose(q_obs[:, 4], q_moved[:, 4])
+        for critic in (s.critic, learner.critic2, s.target_critic, learner.target_critic2):
+            q_obs, q_moved = critic(obs, a_obs), critic(moved, a_obs)
+            assert torch.equal(q_obs[:, :4], q_moved[:, :4]) and not torch.allclose(q_obs[:, 4], q_moved[:, 4])
+        u_obs, u_moved = s.actor.preactivations(obs), s.actor.preactivations(moved)
+        torch.testing.assert_close(u_obs, actor_preactivations(s.actor, obs))
+        assert torch.equal(u_obs[:, :4], u_moved[:, :4]) and not torch.allclose(u_obs[:, 4], u_moved[:, 4])
+    q, q_moved = learner.q_values(obs.numpy()), learner.q_values(moved.numpy())
+    np.testing.assert_array_equal(q[:, :4], q_moved[:, :4])
     # Acting: one row (the NumPy path), one head for many rows, mixed heads; each the head's column.
     x = obs.numpy()
     want = actor_forward(s.actor, obs).detach().numpy()
@@ -610,3 +616,17 @@ def test_masks_are_required_checked_and_kept_in_checkpoints():
     for wrong in (make_learner(_masked(), OBS, ACT, 5, input_masks=other), make_learner(_small(), OBS, ACT, 5)):
         with pytest.raises(ValueError, match="masks"):
             wrong.load_state_dict(a.state_dict())
+    with pytest.raises(ValueError, match="masks"):  # an unmasked learner's state into a masked one
+        a.load_state_dict(make_learner(_small(), OBS, ACT, 5).state_dict())
+    # The first masked runs' checkpoints kept the masks in each network's state: they load too.
+    old = copy.deepcopy(a.state_dict())
+    masks = old.pop("input_masks")
+    for name in ("actor", "critic", "target_actor", "target_critic"):
+        old[name]["input_masks"] = masks
+    c = make_learner(_masked(), OBS, ACT, 5, seed=9, input_masks=MASKS)
+    c.load_state_dict(old)
+    np.testing.assert_array_equal(a.act(x, np.arange(4)), c.act(x, np.arange(4)))
+    given = MASKS.clone()
+    d = make_learner(_masked(), OBS, ACT, 5, input_masks=given)
+    given[0, 0] = 0  # the caller's array is not the learner's
+    assert d.state.actor.input_masks[0, 0] == 1 and d.state.critic.input_masks[0, 0] == 1

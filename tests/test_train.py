@@ -275,8 +275,21 @@ def test_task_head_inputs_train_resume_and_reload_with_the_playroom_masks(tmp_pa
     assert comparable(read_metrics(whole)) == comparable(read_metrics(tmp_path / "part"))
     loaded = load_run(whole)
     assert loaded.learner.kind == "autograd"
-    np.testing.assert_array_equal(loaded.learner.state.actor.input_masks.numpy(),
-                                  loaded.make_env().task_input_masks())
+    # fig3-left's 6 tasks name red, blue or both: 3 distinct masks over (red x, red y, blue x, blue y).
+    np.testing.assert_array_equal(loaded.learner.state.actor.mask_groups.numpy(),
+                                  [[0, 0, 1, 1], [1, 1, 0, 0], [1, 1, 1, 1]])
+
+
+def test_head_input_masks_need_an_environment_that_has_them(capsys):
+    from iu.experiments.train import head_input_masks
+    from iu.playroom import PlayroomEnv
+
+    assert head_input_masks(AgentConfig(), object()) is None
+    with pytest.raises(ValueError, match="task_input_masks"):
+        head_input_masks(AgentConfig(head_inputs="task"), object())
+    env = PlayroomEnv(blocks=2, observed=("red",), tasks=["near(fist, red)", "near(fist, blue)"])
+    np.testing.assert_array_equal(head_input_masks(AgentConfig(head_inputs="task"), env), [[1, 1], [0, 0]])
+    assert "head(s) 1 read no observation column" in capsys.readouterr().err
 
 
 def test_observe_hides_a_block_from_training_and_from_a_reloaded_run(tmp_path):

@@ -14,7 +14,7 @@ from typing import Any
 import torch
 
 from iu.agent.config import AgentConfig
-from iu.agent.learner import Learner, _adam, critic_adam_groups
+from iu.agent.learner import Learner, _adam, critic_adam_groups, network_state
 from iu.agent.losses import action_penalty, actor_loss, td_loss, td_target
 from iu.agent.networks import Critic
 from iu.agent.replay import Batch
@@ -153,6 +153,6 @@ class AutogradLearner(Learner):
         if "noise_gen" in state:
             self.noise_gen.set_state(state["noise_gen"])
         if self.critic2 is not None:
-            self.critic2.load_state_dict(state["critic2"])
-            self.target_critic2.load_state_dict(state["target_critic2"])
+            self.critic2.load_state_dict(network_state(state["critic2"]))
+            self.target_critic2.load_state_dict(network_state(state["target_critic2"]))
             self.critic2_opt.load_state_dict(state["critic2_opt"])

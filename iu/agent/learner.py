@@ -227,6 +227,12 @@ class AdamStepper:
         self.refresh_shadows()
 
 
+def network_state(state: dict[str, Any]) -> dict[str, Any]:
+    """A network's saved state without the input masks that checkpoints of the first masked runs
+    held there (the masks are fixed at construction and checked by `Learner.load_state_dict`)."""
+    return {k: v for k, v in state.items() if k != "input_masks"}
+
+
 class Learner:
     """Owns a `TrainingState` and updates it from replayed batches (the fast path: hand-written
     backward passes and C kernels; `AutogradLearner` is the same update through autograd).
@@ -475,6 +481,7 @@ class Learner:
             "critic_opt": s.critic_opt.state_dict(),
             "num_updates": s.num_updates,
             "obs_norm": None if self.obs_norm is None else self.obs_norm.state_dict(),
+            "input_masks": s.actor.input_masks,
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
@@ -484,13 +491,16 @@ class Learner:
             raise ValueError(f"Learner state is for (obs_dim, action_dim, num_heads) = {sizes}, "
                              f"this learner has {(self.obs_dim, self.action_dim, self.num_heads)}")
         s = self.state
-        saved_masks = state["actor"].get("input_masks")
+        # (Checkpoints of the first masked runs kept the masks in each network's state instead.)
+        saved_masks = state.get("input_masks", state["actor"].get("input_masks"))
         mine = s.actor.input_masks
         if (saved_masks is None) != (mine is None) or (
                 mine is not None and not torch.equal(saved_masks.to(mine), mine)):
             raise ValueError("Learner state was trained with other per-head input masks (head_inputs) "
                              "than this learner has")
-        for name in ("actor", "critic", "target_actor", "target_critic", "actor_opt", "critic_opt"):
+        for name in ("actor", "critic", "target_actor", "target_critic"):
+            getattr(s, name).load_state_dict(network_state(state[name]))
+        for name in ("actor_opt", "critic_opt"):
             getattr(s, name).load_state_dict(state[name])
         self._actor_step.reset()  # the optimisers' state tensors were replaced
         self._critic_step.reset()

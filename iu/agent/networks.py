@@ -36,7 +36,7 @@ def _register_input_masks(module: nn.Module, input_masks: torch.Tensor | None, n
     `mask_groups`: the shared layers run once per distinct mask (M <= K), not once per head."""
     groups = group_of = None
     if input_masks is not None:
-        input_masks = torch.as_tensor(input_masks, dtype=torch.float32)
+        input_masks = torch.as_tensor(input_masks, dtype=torch.float32).clone()  # not the caller's memory
         if input_masks.shape != (num_heads, obs_dim) or not ((input_masks == 0) | (input_masks == 1)).all():
             raise ValueError(f"input_masks must be a (num_heads, obs_dim) = ({num_heads}, {obs_dim}) array of 0 "
                              f"and 1, got shape {tuple(input_masks.shape)} with values "
@@ -44,7 +44,9 @@ def _register_input_masks(module: nn.Module, input_masks: torch.Tensor | None, n
         groups, group_of = torch.unique(input_masks, dim=0, return_inverse=True)
         order = torch.sort(group_of, stable=True).indices
         module.group_sizes = torch.bincount(group_of, minlength=groups.shape[0]).tolist()
-    module.register_buffer("input_masks", input_masks)
+    # Not in the module's state_dict: the masks are fixed at construction (everything below is
+    # derived from them), and `Learner.state_dict` keeps them to check a checkpoint against.
+    module.register_buffer("input_masks", input_masks, persistent=False)
     module.register_buffer("mask_groups", groups, persistent=False)
     module.register_buffer("head_group", group_of, persistent=False)
     # The heads sorted by group (`group_order`) and back (`head_position`): each group's heads

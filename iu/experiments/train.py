@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -270,7 +271,12 @@ def head_input_masks(agent: AgentConfig, env) -> np.ndarray | None:
         raise ValueError(f"--head-inputs {agent.head_inputs} needs an environment that says which observation "
                          f"columns each task reads (a task_input_masks() method, as the playroom's); "
                          f"{type(env).__name__} has none")
-    return masks()
+    masks = masks()
+    blind = [str(i) for i in np.flatnonzero(~np.asarray(masks).any(axis=1))]
+    if blind:  # e.g. --observe hides every object of a head's task
+        print(f"iu: with --head-inputs {agent.head_inputs}, head(s) {', '.join(blind)} read no observation "
+              f"column (none of their task's objects is observed)", file=sys.stderr)
+    return masks
 
 
 RUN_FACTS = ("task_names", "intentional_index")  # written beside the config, derived from it
