@@ -141,8 +141,8 @@ def test_task_input_masks_keep_the_columns_of_the_objects_each_task_names():
     env = PlayroomEnv(blocks=3, pad=True, observed=("pad", "red", "green"), observation="full",
                       tasks=["near(red, blue)", "near(fist, green)", "gather_to_pad", "near(fist, cube)"])
     # columns: pad, red, green (relative), fist xy, fist velocity, red and green velocities
-    assert env.observation_objects() == ["pad", "pad", "red", "red", "green", "green", None, None, None, None,
-                                         "red", "red", "green", "green"]
+    assert env.config.observation_columns == ("pad", "pad", "red", "red", "green", "green", None, None, None, None,
+                                              "red", "red", "green", "green")
     np.testing.assert_array_equal(env.task_input_masks(), [
         [0, 0, 1, 1, 0, 0, 1, 1, 1, 1, 1, 1, 0, 0],  # red (blue is not observed)
         [0, 0, 0, 0, 1, 1, 1, 1, 1, 1, 0, 0, 1, 1],  # green

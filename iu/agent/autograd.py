@@ -59,7 +59,7 @@ class AutogradLearner(Learner):
         if config.twin_critics:
             gen = torch.Generator().manual_seed(int(seed) + 7919)  # its own initialisation
             self.critic2 = Critic(obs_dim, action_dim, num_heads, config.critic_hidden, config.critic_form,
-                                  generator=gen, input_masks=self.input_masks).to(self.device)
+                                  generator=gen, input_masks=self.state.actor.input_masks).to(self.device)
             self.target_critic2 = copy.deepcopy(self.critic2)
             for p in self.target_critic2.parameters():
                 p.requires_grad_(False)
@@ -119,7 +119,7 @@ class AutogradLearner(Learner):
             grads = torch.autograd.grad(a_loss, actor_params)
             for p, g in zip(actor_params, grads):
                 # In the parameter's own layout: fused Adam reads the gradient's memory as if it
-                # were laid out like the parameter (an einsum's gradient may be transposed).
+                # were laid out like the parameter (a product's gradient may be transposed).
                 p.grad = g.contiguous()
             s.actor_opt.step()
             with torch.no_grad():

@@ -262,7 +262,6 @@ class Learner:
                              "columns; the environment's task_input_masks()), and only such a learner takes them")
         if input_masks is not None and type(self) is Learner:
             raise ValueError("the fast learner has no per-head input masks; use the autograd learner")
-        self.input_masks = input_masks  # as given: the autograd learner's second critic reads it
         gen = torch.Generator().manual_seed(int(seed))
         actor = Actor(obs_dim, action_dim, num_heads, config.actor_hidden, generator=gen,
                       input_masks=input_masks).to(self.device)

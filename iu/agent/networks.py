@@ -109,13 +109,6 @@ class Actor(nn.Module):
         h1 = torch.tanh(F.linear(obs, self.w1, self.b1))
         return torch.tanh(F.linear(h1, self.w2, self.b2))
 
-    def _masked_preactivations(self, obs: torch.Tensor) -> torch.Tensor:
-        """The pre-tanh outputs with per-head input masks, head-major (K, B, A) (in plain
-        operations, as `preactivations`)."""
-        h2 = self.torso(_per_head_inputs(self, obs))[self.head_group]  # (K, B, H)
-        h3 = torch.tanh(torch.baddbmm(self.b3.unsqueeze(1), h2, self.w3.transpose(1, 2)))
-        return torch.baddbmm(self.b4.unsqueeze(1), h3, self.w4.transpose(1, 2))
-
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Actions of every head, (B, K, A) (a permuted view of a head-major (K, A, B) tensor)."""
         if self.input_masks is not None:
@@ -140,10 +133,12 @@ class Actor(nn.Module):
     def preactivations(self, obs: torch.Tensor) -> torch.Tensor:
         """The heads' pre-tanh outputs `u_i(s)` (`mu_i = tanh(u_i)`), (B, K, A), in plain autograd
         operations (the learners' pre-activation penalty, AgentConfig.preact_l2)."""
-        if self.input_masks is not None:
-            return self._masked_preactivations(obs).permute(1, 0, 2)
-        h3 = torch.tanh(torch.einsum("khj,bj->bkh", self.w3, self.torso(obs)) + self.b3)
-        return torch.einsum("kah,bkh->bka", self.w4, h3) + self.b4
+        if self.input_masks is None:
+            h2 = self.torso(obs).expand(self.num_heads, -1, -1)  # (K, B, H), every head the same
+        else:
+            h2 = self.torso(_per_head_inputs(self, obs))[self.head_group]  # each head its mask's
+        h3 = torch.tanh(torch.baddbmm(self.b3.unsqueeze(1), h2, self.w3.transpose(1, 2)))
+        return torch.baddbmm(self.b4.unsqueeze(1), h3, self.w4.transpose(1, 2)).permute(1, 0, 2)
 
     def saved_preactivations(self, saved: tuple) -> torch.Tensor:
         """`preactivations` from what `forward_train` saved, (B, K, A) (a view of head-major)."""

@@ -126,21 +126,12 @@ class PlayroomEnv(gymnasium.Env):
                                  f"{k} tasks; available: {self.task_names}") from None
         raise ValueError(f"intentional must be a task index or task text, got {intentional!r}")
 
-    def observation_objects(self) -> list[str | None]:
-        """The object each observation column describes, in column order (None: the fist's own
-        position and velocity, in the "full" observation)."""
-        c = self.config
-        columns: list[str | None] = [n for n in c.observed_objects for _ in (0, 1)]
-        if c.observation == "full":
-            columns += [None] * 4 + [n for n in c.observed_blocks for _ in (0, 1)]
-        return columns
-
     def task_input_masks(self) -> np.ndarray:
         """(K, obs_dim) of 0 and 1: the observation columns of the objects that each head's task
         names (every observation is relative to the fist, so the fist's own columns are always
         kept). AgentConfig.head_inputs "task" gives head i only row i's columns."""
         c = self.config
-        columns = self.observation_objects()
+        columns = c.observation_columns
         masks = np.zeros((len(self.tasks), len(columns)), dtype=np.float32)
         for i, task in enumerate(self.tasks):
             named = set(task.objects(c.object_names, c.properties))

@@ -276,11 +276,17 @@ class SceneConfig:
         return tuple(n for n in self.observed_objects if n != "pad")
 
     @property
-    def obs_dim(self) -> int:
-        n = 2 * len(self.observed_objects)
+    def observation_columns(self) -> tuple[str | None, ...]:
+        """The object each observation column describes, in column order (None: the fist's own
+        position and velocity, in the "full" observation)."""
+        columns: list[str | None] = [n for n in self.observed_objects for _ in (0, 1)]
         if self.observation == "full":
-            n += 4 + 2 * len(self.observed_blocks)
-        return n
+            columns += [None] * 4 + [n for n in self.observed_blocks for _ in (0, 1)]
+        return tuple(columns)
+
+    @property
+    def obs_dim(self) -> int:
+        return len(self.observation_columns)
 
     def centre_limit(self, i: int) -> float:
         """Block i's centre stays within |x|, |y| <= this (less than block_limit if bigger)."""
