@@ -29,6 +29,7 @@ case "$variant" in
   default-observe-red-blue) flags="--agent default --observe red,blue" ;;
   default-task-inputs)   flags="--agent default --head-inputs task" ;;
   default-task-inputs-segment) flags="--agent default --head-inputs task --schedule segment" ;;
+  default-task-inputs-learned) flags="--agent default --head-inputs task --schedule learned" ;;
   default-td3)           flags="--agent default --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-b256)          flags="--agent default --batch-size 256" ;;
   paper)                 flags="--agent paper" ;;

@@ -135,9 +135,81 @@ def test_adaptive_favours_low_values_and_keeps_the_intentional_head():
         s.start_episode(None, None)
 
 
+def test_learned_schedule_is_the_segment_schedule_until_the_intentional_task_is_rewarded():
+    s = make_schedule("learned", 4, 2, rng=0, steps=5)
+    episodes = [_episode(s, np.zeros((10, 4))) for _ in range(800)]
+    for heads in episodes[:20]:
+        assert len(set(heads[:5])) == 1 and len(set(heads[5:10])) == 1  # one head per segment
+    assert np.bincount([e[0] for e in episodes], minlength=4).min() > 150
+    assert 0.65 < np.mean([e[5] != e[0] for e in episodes]) < 0.85
+    assert all((q == 0).all() for q in s.table.values())
+
+
+def test_learned_schedule_table_holds_monte_carlo_returns_of_the_intentional_task():
+    """Q(c, i) moves by `rate` towards the intentional task's mean reward per step from the
+    choice to the episode's end; the other heads' rewards do not count."""
+    s = make_schedule("learned", 3, 1, rng=0, steps=2, memory=1, temperature=0.1, rate=0.5)
+    r = np.array([0.0, 1.0, 0.5, 0.0, 0.25])  # the intentional head's rewards over a 5-step episode
+    heads = [s.start_episode()]
+    for t, reward in enumerate(r):
+        heads.append(s.step(np.array([5.0, reward, 5.0])))
+    # Choices at steps 0, 2 and 4, each conditioned on the one before (none for the first).
+    assert s.choices == [((), heads[0], 0), ((heads[0],), heads[2], 2), ((heads[2],), heads[4], 4)]
+    assert heads[0] == heads[1] and heads[2] == heads[3]
+    s.start_episode()  # learns from the finished episode, then chooses
+    expected: dict = {}
+    for context, head, t in [((), heads[0], 0), ((heads[0],), heads[2], 2), ((heads[2],), heads[4], 4)]:
+        q = expected.setdefault(context, np.zeros(3))
+        q[head] += 0.5 * (r[t:].mean() - q[head])
+    assert s.table.keys() == expected.keys()
+    for context, q in expected.items():
+        np.testing.assert_allclose(s.table[context], q)
+    assert s.table[()][heads[0]] == pytest.approx(0.5 * r.mean())
+    np.testing.assert_allclose(s.probabilities(()), np.exp(s.table[()] / 0.1) / np.exp(s.table[()] / 0.1).sum())
+    np.testing.assert_allclose(s.probabilities((9,)), np.full(3, 1 / 3))  # a context not met
+
+
+def test_learned_schedule_learns_the_sequence_that_reaches_the_intentional_reward():
+    """A toy task whose reward needs head 0 then head 3 (3 segments of 4 steps): the schedule
+    comes to choose 3 after 0 far more often than uniformly."""
+    s = make_schedule("learned", 5, 4, rng=1, steps=4, memory=1, temperature=0.05, rate=0.2)
+    late = []
+    for episode in range(600):
+        heads = [s.start_episode()]
+        for t in range(12):
+            prev = heads[t - 4] if t >= 4 else None
+            reward = float(t >= 4 and heads[t] == 3 and prev == 0)
+            heads.append(s.step(np.array([0, 0, 0, 0, reward], dtype=np.float32)))
+        if episode >= 400:
+            late.append(heads[:12])
+    after_zero = [h[4] for h in late if h[0] == 0] + [h[8] for h in late if h[4] == 0]
+    assert np.mean(np.asarray(after_zero) == 3) > 0.6  # uniform: 0.2
+    assert np.mean([h[0] == 0 for h in late]) > 0.3  # starting with head 0 is learned too
+
+
+def test_learned_schedule_resumes_mid_episode_and_checks_its_options():
+    a = make_schedule("learned", 4, 0, rng=3, steps=3)
+    rng = np.random.default_rng(0)
+    for _ in range(30):
+        _episode(a, rng.random((9, 4)))
+    a.start_episode()
+    a.step(np.ones(4))
+    b = make_schedule("learned", 4, 0, rng=4, steps=3)
+    b.load_state_dict(a.state_dict())
+    assert b.table.keys() == a.table.keys() and all((b.table[k] == a.table[k]).all() for k in a.table)
+    rest = rng.random((40, 4))
+    ha = [a.step(r) for r in rest[:20]] + _episode(a, rest[20:])
+    hb = [b.step(r) for r in rest[:20]] + _episode(b, rest[20:])
+    assert ha == hb and all((b.table[k] == a.table[k]).all() for k in a.table)
+    for bad in (dict(steps=0), dict(memory=-1), dict(memory=1.5), dict(temperature=0), dict(rate=0), dict(rate=2)):
+        with pytest.raises(ValueError, match="learned schedule needs"):
+            make_schedule("learned", 4, 0, **bad)
+
+
 def test_schedules_by_name_and_state_round_trip():
-    assert set(SCHEDULES) == {"fixed", "random-episode", "switch-on-success", "uniform", "segment", "adaptive"}
-    with pytest.raises(ValueError, match="fixed.*random-episode.*switch-on-success.*uniform.*segment.*adaptive"):
+    assert set(SCHEDULES) == {"fixed", "random-episode", "switch-on-success", "uniform", "segment", "adaptive",
+                              "learned"}
+    with pytest.raises(ValueError, match="fixed.*random-episode.*switch-on-success.*uniform.*segment.*adaptive.*learned"):
         make_schedule("greedy", 3, 0)
     with pytest.raises(ValueError):
         make_schedule("fixed", 3, 3)

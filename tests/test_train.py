@@ -66,13 +66,15 @@ LEARNING_OPTIONS = dict(n_step=3, target_clip=True, twin_critics=True, target_no
 @pytest.mark.parametrize("options", [{}, LEARNING_OPTIONS], ids=["default-agent", "learning-options"])
 def test_resume_equals_an_uninterrupted_run(tmp_path, monkeypatch, options):
     """Also with every learning option on (the autograd learner, its second critic and noise
-    generator, n-step sampling, the exploration's generators, the rewarded pool all come back
-    from the checkpoint)."""
+    generator, n-step sampling, the exploration's generators, the rewarded pool and the learned
+    schedule's table all come back from the checkpoint)."""
     monkeypatch.setattr(ReplayBuffer, "POOL_REFRESH", 170)  # rebuilt on both sides of the split, not at it
     agent = AgentConfig(warmup=100, replay_size=5_000, **options)
-    whole = read_metrics(train(tiny(tmp_path / "whole", agent=agent), progress=False))
-    train(tiny(tmp_path / "split", steps=400, agent=agent), progress=False)
-    resumed = read_metrics(train(tiny(tmp_path / "split", steps=800, agent=agent), resume=True, progress=False))
+    schedule = "learned" if options else "fixed"
+    whole = read_metrics(train(tiny(tmp_path / "whole", agent=agent, schedule=schedule), progress=False))
+    train(tiny(tmp_path / "split", steps=400, agent=agent, schedule=schedule), progress=False)
+    resumed = read_metrics(train(tiny(tmp_path / "split", steps=800, agent=agent, schedule=schedule), resume=True,
+                                 progress=False))
     assert comparable(resumed) == comparable(whole)
     config = json.loads((tmp_path / "whole" / "config.json").read_text())
     assert config["agent"]["learner"] == ("autograd" if options else "fast")  # what "auto" resolved to

@@ -269,8 +269,90 @@ class Adaptive(Schedule):
         return self.head
 
 
+class Learned(Schedule):
+    """SAC-X's learned scheduler (SAC-Q, Riedmiller et al. 2018, section 4.2) for the intentional
+    task: as the segment schedule, a head is chosen at the start of each episode and again every
+    `steps` steps, but drawn from `softmax(Q(c, .) / temperature)`. The context c is the last
+    `memory` heads chosen in this episode (fewer at its start; SAC-Q's context is every earlier
+    choice, `memory` >= the choices an episode has), and `Q(c, i)` is the running average (rate
+    `rate`) of the intentional task's mean reward per step from a choice of head i after c to the
+    episode's end, a Monte-Carlo estimate learned from the episodes collected. Q starts at 0 in
+    every context, so until the intentional task is first rewarded this is the segment schedule.
+
+    The table holds the contexts met so far; a finished episode is learned from at the next
+    `start_episode`, so a checkpoint between episodes carries it."""
+
+    name = "learned"
+
+    def __init__(self, num_heads: int, intentional: int, rng=None, steps: int = 40, memory: int = 1,
+                 temperature: float = 0.1, rate: float = 0.1):
+        super().__init__(num_heads, intentional, rng)
+        for label, value in (("steps", steps), ("memory", memory)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < (label == "steps"):
+                raise ValueError(f"learned schedule needs integer {label} >= {int(label == 'steps')}, got {value!r}")
+        if not temperature > 0 or not 0 < rate <= 1:
+            raise ValueError(f"learned schedule needs temperature > 0 and rate in (0, 1], got {temperature}, {rate}")
+        self.steps, self.memory = int(steps), int(memory)
+        self.temperature, self.rate = float(temperature), float(rate)
+        self.table: dict[tuple[int, ...], np.ndarray] = {}  # context -> Q over the K heads
+        self.choices: list[tuple[tuple[int, ...], int, int]] = []  # this episode's (context, head, step)
+        self.rewards: list[float] = []  # this episode's intentional rewards, one per step
+        self.count = 0
+
+    def context(self) -> tuple[int, ...]:
+        """The heads chosen last in this episode that the next choice is conditioned on."""
+        return tuple(head for _, head, _ in self.choices[-self.memory:]) if self.memory else ()
+
+    def probabilities(self, context: tuple[int, ...]) -> np.ndarray:
+        """The distribution of the next choice after `context` (uniform in a context not met)."""
+        q = self.table.get(tuple(context))
+        if q is None:
+            return np.full(self.num_heads, 1.0 / self.num_heads)
+        p = np.exp((q - q.max()) / self.temperature)
+        return p / p.sum()
+
+    def _choose(self) -> int:
+        context = self.context()
+        self.head = int(self.rng.choice(self.num_heads, p=self.probabilities(context)))
+        self.choices.append((context, self.head, len(self.rewards)))
+        self.count = 0
+        return self.head
+
+    def _learn(self) -> None:
+        """The finished episode's Monte-Carlo returns into the table, then forget the episode."""
+        rewards = np.asarray(self.rewards, dtype=np.float64)
+        to_go = np.cumsum(rewards[::-1])[::-1]  # to_go[t]: the sum of rewards from step t on
+        for context, head, t in self.choices:
+            if t < len(rewards):  # a choice that was followed for at least one step
+                q = self.table.setdefault(context, np.zeros(self.num_heads))
+                q[head] += self.rate * (to_go[t] / (len(rewards) - t) - q[head])
+        self.choices, self.rewards = [], []
+
+    def start_episode(self, obs=None, learner=None) -> int:
+        self._learn()
+        return self._choose()
+
+    def step(self, rewards: np.ndarray) -> int:
+        self.rewards.append(float(rewards[self.intentional]))
+        self.count += 1
+        if self.count == self.steps:
+            return self._choose()
+        return self.head
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "count": self.count, "rewards": list(self.rewards),
+                "table": [[list(c), q.tolist()] for c, q in self.table.items()],
+                "choices": [[list(c), h, t] for c, h, t in self.choices]}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.count, self.rewards = int(state["count"]), [float(r) for r in state["rewards"]]
+        self.table = {tuple(c): np.asarray(q, dtype=np.float64) for c, q in state["table"]}
+        self.choices = [(tuple(c), int(h), int(t)) for c, h, t in state["choices"]]
+
+
 SCHEDULES: dict[str, Callable[..., Schedule]] = {
-    cls.name: cls for cls in (Fixed, RandomEpisode, SwitchOnSuccess, Uniform, Segment, Adaptive)
+    cls.name: cls for cls in (Fixed, RandomEpisode, SwitchOnSuccess, Uniform, Segment, Adaptive, Learned)
 }
 
 
@@ -283,7 +365,8 @@ def check_schedule_name(name: str) -> None:
 def make_schedule(name: str, num_heads: int, intentional: int,
                   rng: np.random.Generator | int | None = None, **options) -> Schedule:
     """The schedule called `name` (one of `SCHEDULES`); `options` go to its constructor
-    (`adaptive`: temperature, intentional_prob; `segment`: steps)."""
+    (`adaptive`: temperature, intentional_prob; `segment`: steps; `learned`: steps, memory,
+    temperature, rate)."""
     check_schedule_name(name)
     try:
         return SCHEDULES[name](num_heads, intentional, rng, **options)

@@ -52,7 +52,7 @@ if TYPE_CHECKING:  # imported lazily: `iu --help` should not pay for torch
 
 MANIFEST_NAME = "sweep.json"
 ERRORS_DIR = "errors"
-SCHEDULES = ("fixed", "random-episode", "switch-on-success", "uniform", "segment", "adaptive")
+SCHEDULES = ("fixed", "random-episode", "switch-on-success", "uniform", "segment", "adaptive", "learned")
 """Behaviour schedules (design.md); validation asks `iu.agent.SCHEDULES` when it imports."""
 EPISODE_STEPS = 200  # the playroom's episode length (SceneConfig.episode_steps)
 POLL_S = 1.0  # seconds between progress polls
@@ -82,7 +82,8 @@ class SweepConfig:
     tasks: list[int] | None = None
     """Task counts to compare (each one of the preset's streams); default all of the preset's."""
     schedules: list[str] = field(default_factory=lambda: ["fixed"])
-    """Behaviour schedules to compare: fixed, random-episode, switch-on-success, uniform, segment, adaptive."""
+    """Behaviour schedules to compare: fixed, random-episode, switch-on-success, uniform, segment, adaptive,
+    learned."""
     steps: int = 20_000
     """Environment steps of every run (the preset's full budget is `presets.get(name).full_steps`)."""
     eval_every: int = 5_000

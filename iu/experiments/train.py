@@ -65,7 +65,8 @@ class TrainConfig:
     eval_episodes_intentional: int = 50
     """Greedy test episodes of the intentional head at each evaluation."""
     schedule: str = "fixed"
-    """Behaviour schedule: fixed, random-episode, switch-on-success, uniform, segment, adaptive."""
+    """Behaviour schedule: fixed, random-episode, switch-on-success, uniform, segment, adaptive,
+    learned."""
     save_replay: bool = True
     """Keep the replay buffer in checkpoints (needed for an exact resume; large for long runs)."""
     threads: int = 2
