@@ -44,6 +44,9 @@ def test_run_folder_holds_config_metrics_tensorboard_and_checkpoint(tmp_path):
     assert rows[0]["test_episodes"][config["intentional_index"]] == 2
     assert "critic_loss" in rows[1] and "actor_loss" in rows[1]
     assert rows[0]["actor_saturation"] is None and all(0.0 <= r["actor_saturation"] <= 1.0 for r in rows[1:])
+    # The fixed schedule followed the intentional head at every training step.
+    assert rows[0]["followed"] is None and all(r["followed"] == [float(i == config["intentional_index"])
+                                                                for i in range(6)] for r in rows[1:])
     assert any(p.name.startswith("events.") for p in (run / "tb").iterdir())
     # The config file is enough to rebuild the run.
     loaded = load_run(run)

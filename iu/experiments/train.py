@@ -394,13 +394,14 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
     last_test = metrics_rows[-1]["test_reward"][intentional] if metrics_rows else float("nan")
     episode_t = 0
     train_reward_sum, train_steps = 0.0, 0
+    followed = np.zeros(num_heads)  # training steps that followed each head since the last evaluation
     losses: dict[str, float] = {}
     loss_counts: dict[str, int] = {}
     start = time.perf_counter()
 
     def evaluate_log_checkpoint() -> float:
         """Test every head, append a metrics row, and checkpoint at an episode boundary."""
-        nonlocal evaluations, train_reward_sum, train_steps, losses, loss_counts
+        nonlocal evaluations, train_reward_sum, train_steps, followed, losses, loss_counts
         evaluations += 1
         result = evaluator.run(learner.act, seed=_eval_seed(config.seed, evaluations))
         wall = wall_offset + time.perf_counter() - start
@@ -408,6 +409,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
             "step": step,
             "wall_s": round(wall, 3),
             "train_reward": train_reward_sum / train_steps if train_steps else None,
+            "followed": (followed / train_steps).tolist() if train_steps else None,
             **{k: float(v) / loss_counts[k] for k, v in losses.items()},
             **replay.pool_stats(),
             "actor_saturation": learner.actor_saturation(replay.spread_observations(SATURATION_PROBE)) if len(replay)
@@ -418,7 +420,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         with metrics_file.open("a") as handle:
             handle.write(json.dumps(row) + "\n")
         _log_tensorboard(writer, row, env.task_names, intentional)
-        train_reward_sum, train_steps, losses, loss_counts = 0.0, 0, {}, {}
+        train_reward_sum, train_steps, followed, losses, loss_counts = 0.0, 0, np.zeros(num_heads), {}, {}
         if episode_t == 0:  # at an episode boundary: a resume continues exactly from here
             save_checkpoint(ckpt_path, {
                 "step": step,
@@ -463,6 +465,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         replay.add(obs, action, rewards, next_obs, terminated, last=episode_end)
         train_reward_sum += float(rewards[intentional])
         train_steps += 1
+        followed[head] += 1
         head = schedule.step(rewards)
         obs = next_obs
         if episode_end:
