@@ -148,31 +148,42 @@ def test_learned_schedule_is_the_segment_schedule_until_the_intentional_task_is_
 def test_learned_schedule_table_holds_monte_carlo_returns_of_the_intentional_task():
     """Q(c, i) moves by `rate` towards the intentional task's mean reward per step from the
     choice to the episode's end; the other heads' rewards do not count."""
-    s = make_schedule("learned", 3, 1, rng=0, steps=2, memory=1, temperature=0.1, rate=0.5)
-    r = np.array([0.0, 1.0, 0.5, 0.0, 0.25])  # the intentional head's rewards over a 5-step episode
+    s = make_schedule("learned", 3, 1, rng=0, steps=2, memory=1, temperature=0.5, rate=0.5)
+    r = np.array([0.0, 1.0, 0.5, 0.0, 0.25, 0.0])  # the intentional head's rewards over a 6-step episode
     heads = [s.start_episode()]
     for t, reward in enumerate(r):
         heads.append(s.step(np.array([5.0, reward, 5.0])))
-    # Choices at steps 0, 2 and 4, each conditioned on the one before (none for the first).
-    assert s.choices == [((), heads[0], 0), ((heads[0],), heads[2], 2), ((heads[2],), heads[4], 4)]
-    assert heads[0] == heads[1] and heads[2] == heads[3]
+    # Choices at steps 0, 2 and 4, each conditioned on the one before (none for the first), and
+    # one after the episode's last step, never followed.
+    followed = [((), heads[0], 0), ((heads[0],), heads[2], 2), ((heads[2],), heads[4], 4)]
+    assert s.choices == followed + [((heads[4],), heads[6], 6)]
+    assert heads[0] == heads[1] and heads[2] == heads[3] and heads[4] == heads[5]
     s.start_episode()  # learns from the finished episode, then chooses
     expected: dict = {}
-    for context, head, t in [((), heads[0], 0), ((heads[0],), heads[2], 2), ((heads[2],), heads[4], 4)]:
+    for context, head, t in followed:
         q = expected.setdefault(context, np.zeros(3))
         q[head] += 0.5 * (r[t:].mean() - q[head])
-    assert s.table.keys() == expected.keys()
+    assert s.table.keys() == expected.keys()  # the unfollowed choice is not learned from
     for context, q in expected.items():
         np.testing.assert_allclose(s.table[context], q)
     assert s.table[()][heads[0]] == pytest.approx(0.5 * r.mean())
-    np.testing.assert_allclose(s.probabilities(()), np.exp(s.table[()] / 0.1) / np.exp(s.table[()] / 0.1).sum())
+    # The temperature is in units of the table's largest |Q|.
+    scale = max(np.abs(q).max() for q in expected.values())
+    logits = (s.table[()] - s.table[()].max()) / (0.5 * scale)
+    np.testing.assert_allclose(s.probabilities(()), np.exp(logits) / np.exp(logits).sum())
     np.testing.assert_allclose(s.probabilities((9,)), np.full(3, 1 / 3))  # a context not met
+    # Scale-free: the same episode with rewards 100 times larger gives the same distributions.
+    big = make_schedule("learned", 3, 1, rng=0, steps=2, memory=1, temperature=0.5, rate=0.5)
+    _episode(big, np.outer(r, [0.0, 100.0, 0.0]))
+    big.start_episode()
+    for context in expected:
+        np.testing.assert_allclose(big.probabilities(context), s.probabilities(context))
 
 
 def test_learned_schedule_learns_the_sequence_that_reaches_the_intentional_reward():
     """A toy task whose reward needs head 0 then head 3 (3 segments of 4 steps): the schedule
     comes to choose 3 after 0 far more often than uniformly."""
-    s = make_schedule("learned", 5, 4, rng=1, steps=4, memory=1, temperature=0.05, rate=0.2)
+    s = make_schedule("learned", 5, 4, rng=1, steps=4, memory=1, temperature=0.25, rate=0.2)
     late = []
     for episode in range(600):
         heads = [s.start_episode()]
@@ -201,6 +212,11 @@ def test_learned_schedule_resumes_mid_episode_and_checks_its_options():
     ha = [a.step(r) for r in rest[:20]] + _episode(a, rest[20:])
     hb = [b.step(r) for r in rest[:20]] + _episode(b, rest[20:])
     assert ha == hb and all((b.table[k] == a.table[k]).all() for k in a.table)
+    # Between episodes (after the last step, before the next start), as a training checkpoint.
+    c = make_schedule("learned", 4, 0, rng=5, steps=3)
+    c.load_state_dict(a.state_dict())
+    assert c.rewards and c.choices and c.start_episode() == a.start_episode()
+    assert all((c.table[k] == a.table[k]).all() for k in a.table) and any(q.any() for q in a.table.values())
     for bad in (dict(steps=0), dict(memory=-1), dict(memory=1.5), dict(temperature=0), dict(rate=0), dict(rate=2)):
         with pytest.raises(ValueError, match="learned schedule needs"):
             make_schedule("learned", 4, 0, **bad)

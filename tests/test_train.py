@@ -113,6 +113,25 @@ def test_resume_after_a_crash_drops_rows_past_the_checkpoint(tmp_path, monkeypat
     assert comparable(resumed) == comparable(whole)
 
 
+def test_followed_counts_the_head_that_acted_at_each_training_step(tmp_path, monkeypatch):
+    from iu.agent.learner import Learner
+
+    acted = []  # the head of each training step's action (test episodes act for many rows at once)
+    act = Learner.act
+
+    def recording_act(self, obs, heads):
+        if np.ndim(heads) == 0:
+            acted.append(int(heads))
+        return act(self, obs, heads)
+
+    monkeypatch.setattr(Learner, "act", recording_act)
+    rows = read_metrics(train(tiny(tmp_path / "run", schedule="uniform"), progress=False))
+    assert len(acted) == 800
+    for row, part in zip(rows[1:], (acted[:400], acted[400:])):
+        np.testing.assert_allclose(row["followed"], np.bincount(part, minlength=6) / 400)
+    assert min(rows[1]["followed"]) > 0.1  # the uniform schedule followed every head
+
+
 def test_resuming_to_a_step_already_reached_is_refused_and_changes_nothing(tmp_path):
     run = train(tiny(tmp_path / "run", steps=400), progress=False)
     before = {p.name: p.read_bytes() for p in run.iterdir() if p.is_file()}

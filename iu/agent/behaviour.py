@@ -272,11 +272,15 @@ class Adaptive(Schedule):
 class Learned(Schedule):
     """SAC-X's learned scheduler (SAC-Q, Riedmiller et al. 2018, section 4.2) for the intentional
     task: as the segment schedule, a head is chosen at the start of each episode and again every
-    `steps` steps, but drawn from `softmax(Q(c, .) / temperature)`. The context c is the last
-    `memory` heads chosen in this episode (fewer at its start; SAC-Q's context is every earlier
-    choice, `memory` >= the choices an episode has), and `Q(c, i)` is the running average (rate
-    `rate`) of the intentional task's mean reward per step from a choice of head i after c to the
-    episode's end, a Monte-Carlo estimate learned from the episodes collected. Q starts at 0 in
+    `steps` steps, but drawn from `softmax(Q(c, .) / (temperature * scale))`. The context c is the
+    last `memory` heads chosen in this episode (fewer at its start; SAC-Q's context is every
+    earlier choice, `memory` >= the choices an episode has, less one), and `Q(c, i)` is the
+    running average (rate `rate`) of the intentional task's mean reward per step from a choice of
+    head i after c to the episode's end, a Monte-Carlo estimate learned from the episodes
+    collected; choices at every position of the episode share one table row per context. `scale`
+    is the largest |Q| in the table, so that the temperature does not depend on the reward's
+    scale: the best head of a context is favoured over one valued 0 by at most e^(1/temperature)
+    (temperature 0.5: e^2, 7.4 times), never to the exclusion of the others. Q starts at 0 in
     every context, so until the intentional task is first rewarded this is the segment schedule.
 
     The table holds the contexts met so far; a finished episode is learned from at the next
@@ -285,7 +289,7 @@ class Learned(Schedule):
     name = "learned"
 
     def __init__(self, num_heads: int, intentional: int, rng=None, steps: int = 40, memory: int = 1,
-                 temperature: float = 0.1, rate: float = 0.1):
+                 temperature: float = 0.5, rate: float = 0.1):
         super().__init__(num_heads, intentional, rng)
         for label, value in (("steps", steps), ("memory", memory)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < (label == "steps"):
@@ -306,9 +310,10 @@ class Learned(Schedule):
     def probabilities(self, context: tuple[int, ...]) -> np.ndarray:
         """The distribution of the next choice after `context` (uniform in a context not met)."""
         q = self.table.get(tuple(context))
-        if q is None:
+        scale = max((np.abs(row).max() for row in self.table.values()), default=0.0)
+        if q is None or scale == 0:
             return np.full(self.num_heads, 1.0 / self.num_heads)
-        p = np.exp((q - q.max()) / self.temperature)
+        p = np.exp((q - q.max()) / (self.temperature * scale))
         return p / p.sum()
 
     def _choose(self) -> int:

@@ -537,4 +537,6 @@ def _log_tensorboard(writer, row: dict, task_names: list[str], intentional: int)
     for name, reward, success in zip(task_names, row["test_reward"], row["test_success"]):
         writer.add_scalar(f"test_reward/{name}", reward, step)
         writer.add_scalar(f"test_success/{name}", success, step)
+    for name, share in zip(task_names, row.get("followed") or ()):
+        writer.add_scalar(f"followed/{name}", share, step)
     writer.flush()
