@@ -30,8 +30,19 @@ def comparable(rows: list[dict]) -> list[dict]:
     return [{k: v for k, v in row.items() if k != "wall_s"} for row in rows]
 
 
-def test_run_folder_holds_config_metrics_tensorboard_and_checkpoint(tmp_path):
-    run = train(tiny(tmp_path / "run"), progress=False)
+def test_run_folder_holds_config_metrics_tensorboard_and_checkpoint(tmp_path, monkeypatch):
+    from iu.agent.learner import Learner
+
+    acted = []  # the head of each training step's action (test episodes act for many rows at once)
+    act = Learner.act
+
+    def recording_act(self, obs, heads):
+        if np.ndim(heads) == 0:
+            acted.append(int(heads))
+        return act(self, obs, heads)
+
+    monkeypatch.setattr(Learner, "act", recording_act)
+    run = train(tiny(tmp_path / "run", schedule="uniform"), progress=False)
     assert {"config.json", "metrics.jsonl", "checkpoint.pt", "progress.json", "tb"} <= {p.name for p in run.iterdir()}
     config = json.loads((run / "config.json").read_text())
     assert config["task_names"][config["intentional_index"]] == "near(red, blue)"
@@ -44,9 +55,11 @@ def test_run_folder_holds_config_metrics_tensorboard_and_checkpoint(tmp_path):
     assert rows[0]["test_episodes"][config["intentional_index"]] == 2
     assert "critic_loss" in rows[1] and "actor_loss" in rows[1]
     assert rows[0]["actor_saturation"] is None and all(0.0 <= r["actor_saturation"] <= 1.0 for r in rows[1:])
-    # The fixed schedule followed the intentional head at every training step.
-    assert rows[0]["followed"] is None and all(r["followed"] == [float(i == config["intentional_index"])
-                                                                for i in range(6)] for r in rows[1:])
+    # `followed`: the share of the training steps since the last row that acted with each head.
+    assert rows[0]["followed"] is None and len(acted) == 800
+    for row, part in zip(rows[1:], (acted[:400], acted[400:])):
+        np.testing.assert_allclose(row["followed"], np.bincount(part, minlength=6) / 400)
+    assert min(rows[1]["followed"]) > 0.1  # the uniform schedule followed every head
     assert any(p.name.startswith("events.") for p in (run / "tb").iterdir())
     # The config file is enough to rebuild the run.
     loaded = load_run(run)
@@ -111,25 +124,6 @@ def test_resume_after_a_crash_drops_rows_past_the_checkpoint(tmp_path, monkeypat
         handle.write(json.dumps({"step": 600, "test_reward": [0.0] * 6}) + "\n")
     resumed = read_metrics(train(tiny(tmp_path / "crash"), resume=True, progress=False))
     assert comparable(resumed) == comparable(whole)
-
-
-def test_followed_counts_the_head_that_acted_at_each_training_step(tmp_path, monkeypatch):
-    from iu.agent.learner import Learner
-
-    acted = []  # the head of each training step's action (test episodes act for many rows at once)
-    act = Learner.act
-
-    def recording_act(self, obs, heads):
-        if np.ndim(heads) == 0:
-            acted.append(int(heads))
-        return act(self, obs, heads)
-
-    monkeypatch.setattr(Learner, "act", recording_act)
-    rows = read_metrics(train(tiny(tmp_path / "run", schedule="uniform"), progress=False))
-    assert len(acted) == 800
-    for row, part in zip(rows[1:], (acted[:400], acted[400:])):
-        np.testing.assert_allclose(row["followed"], np.bincount(part, minlength=6) / 400)
-    assert min(rows[1]["followed"]) > 0.1  # the uniform schedule followed every head
 
 
 def test_resuming_to_a_step_already_reached_is_refused_and_changes_nothing(tmp_path):
