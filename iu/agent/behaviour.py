@@ -198,17 +198,21 @@ class Segment(Schedule):
     def __init__(self, num_heads: int, intentional: int, rng=None, steps: int = 40):
         super().__init__(num_heads, intentional, rng)
         if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
-            raise ValueError(f"segment schedule needs steps >= 1, got {steps!r}")
+            raise ValueError(f"{self.name} schedule needs steps >= 1, got {steps!r}")
         self.steps, self.count = int(steps), 0
 
-    def start_episode(self, obs=None, learner=None) -> int:
+    def _choose(self) -> int:
+        """A new segment: its head (here drawn uniformly), with the step count restarted."""
         self.head, self.count = int(self.rng.integers(self.num_heads)), 0
         return self.head
+
+    def start_episode(self, obs=None, learner=None) -> int:
+        return self._choose()
 
     def step(self, rewards: np.ndarray) -> int:
         self.count += 1
         if self.count == self.steps:
-            return self.start_episode()
+            return self._choose()
         return self.head
 
     def state_dict(self) -> dict[str, Any]:
@@ -269,7 +273,7 @@ class Adaptive(Schedule):
         return self.head
 
 
-class Learned(Schedule):
+class Learned(Segment):
     """SAC-X's learned scheduler (SAC-Q, Riedmiller et al. 2018, section 4.2) for the intentional
     task: as the segment schedule, a head is chosen at the start of each episode and again every
     `steps` steps, but drawn from `softmax(Q(c, .) / (temperature * scale))`. The context c is the
@@ -290,18 +294,15 @@ class Learned(Schedule):
 
     def __init__(self, num_heads: int, intentional: int, rng=None, steps: int = 40, memory: int = 1,
                  temperature: float = 0.5, rate: float = 0.1):
-        super().__init__(num_heads, intentional, rng)
-        for label, value in (("steps", steps), ("memory", memory)):
-            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < (label == "steps"):
-                raise ValueError(f"learned schedule needs integer {label} >= {int(label == 'steps')}, got {value!r}")
+        super().__init__(num_heads, intentional, rng, steps)
+        if isinstance(memory, bool) or not isinstance(memory, (int, np.integer)) or memory < 0:
+            raise ValueError(f"learned schedule needs integer memory >= 0, got {memory!r}")
         if not temperature > 0 or not 0 < rate <= 1:
             raise ValueError(f"learned schedule needs temperature > 0 and rate in (0, 1], got {temperature}, {rate}")
-        self.steps, self.memory = int(steps), int(memory)
-        self.temperature, self.rate = float(temperature), float(rate)
+        self.memory, self.temperature, self.rate = int(memory), float(temperature), float(rate)
         self.table: dict[tuple[int, ...], np.ndarray] = {}  # context -> Q over the K heads
         self.choices: list[tuple[tuple[int, ...], int, int]] = []  # this episode's (context, head, step)
         self.rewards: list[float] = []  # this episode's intentional rewards, one per step
-        self.count = 0
 
     def context(self) -> tuple[int, ...]:
         """The heads chosen last in this episode that the next choice is conditioned on."""
@@ -317,6 +318,8 @@ class Learned(Schedule):
         return p / p.sum()
 
     def _choose(self) -> int:
+        """A new segment, its head drawn from the table's distribution after this episode's
+        context."""
         context = self.context()
         self.head = int(self.rng.choice(self.num_heads, p=self.probabilities(context)))
         self.choices.append((context, self.head, len(self.rewards)))
@@ -339,19 +342,16 @@ class Learned(Schedule):
 
     def step(self, rewards: np.ndarray) -> int:
         self.rewards.append(float(rewards[self.intentional]))
-        self.count += 1
-        if self.count == self.steps:
-            return self._choose()
-        return self.head
+        return super().step(rewards)
 
     def state_dict(self) -> dict[str, Any]:
-        return {**super().state_dict(), "count": self.count, "rewards": list(self.rewards),
+        return {**super().state_dict(), "rewards": list(self.rewards),
                 "table": [[list(c), q.tolist()] for c, q in self.table.items()],
                 "choices": [[list(c), h, t] for c, h, t in self.choices]}
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         super().load_state_dict(state)
-        self.count, self.rewards = int(state["count"]), [float(r) for r in state["rewards"]]
+        self.rewards = [float(r) for r in state["rewards"]]
         self.table = {tuple(c): np.asarray(q, dtype=np.float64) for c, q in state["table"]}
         self.choices = [(tuple(c), int(h), int(t)) for c, h, t in state["choices"]]
 
