@@ -176,3 +176,77 @@ def test_actor_saturation_reads_the_heads_pre_tanh_outputs(tmp_path: Path, capsy
     assert "| 1.00 / 1.00 |" in printed and out.read_text() == printed
     assert script["main"]([str(tmp_path / "missing")]) == 2
     assert "actor_saturation:" in capsys.readouterr().err
+
+
+def test_pad_stages_starts_episodes_with_blocks_at_the_pad(tmp_path: Path, monkeypatch, capsys) -> None:
+    """With the fist held still, j blocks start and end at the pad, gather_to_pad is rewarded at
+    every step exactly when all three are there, and the head's rows equal the at-rest reference;
+    a scene without a pad and a missing run are clear errors."""
+    import iu.experiments.run as run_module
+    from iu.agent import AgentConfig
+    from iu.experiments.train import TrainConfig, train
+
+    run = train(TrainConfig(experiment="fig5-left", tasks=7, steps=200, eval_every=200, eval_episodes=1,
+                            eval_episodes_intentional=1, threads=1, out=str(tmp_path / "k7-fixed-s0"),
+                            agent=AgentConfig(warmup=100, replay_size=1000)), progress=False)
+    script = runpy.run_path(str(SCRIPTS / "pad_stages.py"))
+    real_load = run_module.load_run
+
+    def load_still(path):
+        loaded = real_load(path)
+        loaded.learner.act = lambda obs, head: np.zeros((len(obs), 2), np.float32)
+        return loaded
+
+    monkeypatch.setattr(run_module, "load_run", load_still)
+    task, step, rows = script["stage_rows"](run, None, episodes=3)
+    assert task == "gather_to_pad" and step == 200
+    assert [r["at the pad at the start"] for r in rows] == [0, 1, 2, 3]
+    assert [r["at the pad at the end"] for r in rows] == [0, 1, 2, 3]
+    assert [r["mean reward"] for r in rows] == [0, 0, 0, 1] == [r["fist at rest: mean reward"] for r in rows]
+    _, _, one = script["stage_rows"](run, "near(red, pad)", episodes=6)
+    assert all(0 <= r["mean reward"] <= 1 for r in one) and one[0]["mean reward"] == 0 and one[3]["mean reward"] == 1
+    monkeypatch.setattr(run_module, "load_run", real_load)
+    out = tmp_path / "stages.md"
+    assert script["main"]([str(run), "--episodes", "1", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "gather_to_pad head" in printed and out.read_text() == printed
+    no_pad = train(TrainConfig(experiment="fig3-left", tasks=1, steps=200, eval_every=200, eval_episodes=1,
+                               eval_episodes_intentional=1, threads=1, out=str(tmp_path / "k1-fixed-s0"),
+                               agent=AgentConfig(warmup=100, replay_size=1000)), progress=False)
+    assert script["main"]([str(no_pad)]) == 2 and "has no pad" in capsys.readouterr().err
+    assert script["main"]([str(tmp_path / "missing")]) == 2 and "pad_stages:" in capsys.readouterr().err
+
+
+def test_critic_values_splits_replayed_states_by_reward(tmp_path: Path, capsys) -> None:
+    """Each head's replayed states split into rewarded and not, whose shares add up to 1 and whose
+    returns are the stored rewards' discounted sums to each episode's end, computed here per
+    200-step episode; a run without a checkpoint is a clear error."""
+    from iu.agent import AgentConfig
+    from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from iu.experiments.train import TrainConfig, train
+
+    run = train(TrainConfig(experiment="fig3-left", tasks=6, steps=400, eval_every=200, eval_episodes=1,
+                            eval_episodes_intentional=1, threads=1, out=str(tmp_path / "k6-fixed-s0"),
+                            agent=AgentConfig(warmup=100, replay_size=1000)), progress=False)
+    script = runpy.run_path(str(SCRIPTS / "critic_values.py"))
+    result = script["critic_values"](run, window=400, states=400)
+    rewards = ReplayBuffer.stored_rewards(load_checkpoint(run / CHECKPOINT_NAME)["replay"])
+    assert rewards.shape == (400, 6) and result["step"] == 400 and result["gamma"] == 0.99
+    assert 0 < (rewards > 0).mean() < 1  # both groups hold states
+    discount = 0.99 ** np.arange(200)
+    returns = np.concatenate([[(discount[:200 - t, None] * episode[t:]).sum(axis=0) for t in range(200)]
+                              for episode in (rewards[:200], rewards[200:])])
+    for i, row in enumerate(result["rows"]):
+        positive = rewards[:, i] > 0
+        assert row["rewarded: share"] + row["not rewarded: share"] == pytest.approx(1.0)
+        for group, rows_in in (("rewarded", positive), ("not rewarded", ~positive)):
+            if rows_in.any():
+                assert row[f"{group}: return"] == pytest.approx(returns[rows_in, i].mean(), rel=1e-4, abs=1e-5)
+                assert np.isfinite(row[f"{group}: Q(s, mu)"]) and np.isfinite(row[f"{group}: Q(s, a)"])
+            else:
+                assert row[f"{group}: Q(s, mu)"] is None
+    out = tmp_path / "values.md"
+    assert script["main"]([str(run), "--window", "400", "--states", "50", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| near(red, blue) |" in printed and out.read_text() == printed
+    assert script["main"]([str(tmp_path / "missing")]) == 2 and "critic_values:" in capsys.readouterr().err

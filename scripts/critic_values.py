@@ -1,0 +1,113 @@
+#!/usr/bin/env python
+"""Whether each head's critic tells its rewarded states from the others: Q at replayed states.
+
+    .venv/bin/python scripts/critic_values.py sweeps/learning/default-task-inputs-segment-fig5-left-k7-s0
+    .venv/bin/python scripts/critic_values.py RUN_DIR --window 40000 --states 3000 --out critic-values.md
+
+Loads the run's checkpoint (saved with its replay) and, at up to `--states` of the newest
+`--window` stored transitions per group, splits them per head i by whether the transition's
+reward r_i is positive. Per head and group: the share of the window in the group, the mean of
+Q_i(s, mu_i(s)) (the head's own greedy action) and of Q_i(s, a) (the stored behaviour action),
+and the mean discounted return of the stored rewards from s to the end of its episode. That
+return is not the critic's target: the time limit bootstraps, so a value can exceed it by up to
+gamma^(steps left) / (1 - gamma); it shows how much reward the behaviour collected from such
+states. A critic that scores a head's rewarded states far above the others has learned what
+the task rewards; a head that still scores 0 in test episodes then has an actor that does not
+reach those states. Reads the checkpoint only; writes nothing but `--out`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def critic_values(run_dir: Path, window: int, states: int, seed: int = 0) -> dict:
+    """{"step", "gamma", "rows": one dict per head} for `run_dir` (see the module's docstring)."""
+    import torch
+
+    from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from iu.experiments.run import load_run
+
+    torch.set_num_threads(1)
+    run = load_run(run_dir)
+    replay = load_checkpoint(run_dir / CHECKPOINT_NAME).get("replay")
+    if not replay or not int(replay["size"]):
+        raise ValueError(f"{run_dir}: its checkpoint holds no replay (trained with save_replay off?)")
+    obs_dim, action_dim, k = (int(x) for x in replay["dims"])
+    data = np.asarray(replay["data"], dtype=np.float32)
+    if len(data) == int(replay["capacity"]):
+        data = np.roll(data, -int(replay["pos"]), axis=0)  # oldest first
+    obs = data[:, :obs_dim]
+    action = data[:, obs_dim:obs_dim + action_dim]
+    rewards = data[:, obs_dim + action_dim:obs_dim + action_dim + k]
+    episode_end = data[:, -1] > 0  # the `last` column: a time limit or a terminal
+    gamma = run.config.agent.gamma
+    returns = np.zeros_like(rewards)
+    running = np.zeros(k, np.float32)
+    for j in range(len(data) - 1, -1, -1):
+        if episode_end[j]:
+            running[:] = 0.0
+        running = rewards[j] + gamma * running
+        returns[j] = running
+    lo = max(0, len(data) - window)
+    learner, rng = run.learner, np.random.default_rng(seed)
+    rows = []
+    for i, task in enumerate(run.task_names):
+        row = {"task": task}
+        for group, rows_in in (("rewarded", np.flatnonzero(rewards[lo:, i] > 0) + lo),
+                               ("not rewarded", np.flatnonzero(rewards[lo:, i] <= 0) + lo)):
+            row[f"{group}: share"] = len(rows_in) / (len(data) - lo)
+            if not len(rows_in):
+                row.update({f"{group}: Q(s, mu)": None, f"{group}: Q(s, a)": None, f"{group}: return": None})
+                continue
+            pick = rng.choice(rows_in, min(states, len(rows_in)), replace=False)
+            x = torch.from_numpy(learner._obs_array(obs[pick]))
+            with torch.no_grad():
+                mu = torch.tanh(learner.state.actor.preactivations(x))
+                q_mu = learner.state.critic(x, mu)[:, i]
+                q_a = learner.state.critic(x, torch.from_numpy(action[pick]))[:, i]
+            row.update({f"{group}: Q(s, mu)": q_mu.mean().item(), f"{group}: Q(s, a)": q_a.mean().item(),
+                        f"{group}: return": float(returns[pick, i].mean())})
+        rows.append(row)
+    return {"step": run.step, "gamma": gamma, "rows": rows}
+
+
+def table(run_dir: Path, result: dict, window: int, states: int) -> str:
+    keys = list(result["rows"][0])[1:]
+    lines = [f"Critic values of {run_dir} at step {result['step']:,}: the newest {window:,} replayed transitions, "
+             f"split per head by whether its reward is positive (up to {states:,} states per group; return: the "
+             f"stored rewards' discounted sum to the episode's end, gamma {result['gamma']:g}).", "",
+             "| task | " + " | ".join(keys) + " |", "|---|" + "---:|" * len(keys)]
+    for r in result["rows"]:
+        cells = ["-" if r[key] is None else f"{100 * r[key]:.1f}%" if key.endswith("share") else f"{r[key]:.1f}"
+                 for key in keys]
+        lines.append(f"| {r['task']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("run", type=Path, metavar="RUN_DIR")
+    p.add_argument("--window", type=int, default=40_000, help="newest stored transitions to read (default 40000)")
+    p.add_argument("--states", type=int, default=3000, help="states per head and group (default 3000)")
+    p.add_argument("--out", type=Path, help="also write the table to this file")
+    args = p.parse_args(argv)
+    if args.window < 1 or args.states < 1:
+        p.error(f"--window and --states must be at least 1, got {args.window} and {args.states}")
+    try:
+        text = table(args.run, critic_values(args.run, args.window, args.states), args.window, args.states)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"critic_values: {e}", file=sys.stderr)
+        return 2
+    from iu.experiments.files import print_table
+
+    print_table(text, args.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
