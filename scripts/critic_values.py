@@ -29,6 +29,7 @@ def critic_values(run_dir: Path, window: int, states: int, seed: int = 0) -> dic
     """{"step", "gamma", "rows": one dict per head} for `run_dir` (see the module's docstring)."""
     import torch
 
+    from iu.agent.replay import ReplayBuffer
     from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
     from iu.experiments.run import load_run
 
@@ -37,30 +38,27 @@ def critic_values(run_dir: Path, window: int, states: int, seed: int = 0) -> dic
     replay = load_checkpoint(run_dir / CHECKPOINT_NAME).get("replay")
     if not replay or not int(replay["size"]):
         raise ValueError(f"{run_dir}: its checkpoint holds no replay (trained with save_replay off?)")
-    obs_dim, action_dim, k = (int(x) for x in replay["dims"])
-    data = np.asarray(replay["data"], dtype=np.float32)
-    if len(data) == int(replay["capacity"]):
-        data = np.roll(data, -int(replay["pos"]), axis=0)  # oldest first
-    obs = data[:, :obs_dim]
-    action = data[:, obs_dim:obs_dim + action_dim]
-    rewards = data[:, obs_dim + action_dim:obs_dim + action_dim + k]
-    episode_end = data[:, -1] > 0  # the `last` column: a time limit or a terminal
-    gamma = run.config.agent.gamma
+    stored = ReplayBuffer.stored_transitions(replay)
+    obs, action, rewards, episode_end = stored["obs"], stored["action"], stored["rewards"], stored["last"]
+    if episode_end is None:
+        raise ValueError(f"{run_dir}: its replay predates the episode-end column; retrain to read its returns")
+    gamma, n = run.config.agent.gamma, len(rewards)
+    lo = max(0, n - window)
+    # A return needs only the later rows of its episode, all of them inside the newest window.
     returns = np.zeros_like(rewards)
-    running = np.zeros(k, np.float32)
-    for j in range(len(data) - 1, -1, -1):
-        if episode_end[j]:
+    running = np.zeros(rewards.shape[1], np.float32)
+    for j in range(n - 1, lo - 1, -1):
+        if episode_end[j]:  # a time limit or a terminal
             running[:] = 0.0
         running = rewards[j] + gamma * running
         returns[j] = running
-    lo = max(0, len(data) - window)
     learner, rng = run.learner, np.random.default_rng(seed)
     rows = []
     for i, task in enumerate(run.task_names):
         row = {"task": task}
         for group, rows_in in (("rewarded", np.flatnonzero(rewards[lo:, i] > 0) + lo),
                                ("not rewarded", np.flatnonzero(rewards[lo:, i] <= 0) + lo)):
-            row[f"{group}: share"] = len(rows_in) / (len(data) - lo)
+            row[f"{group}: share"] = len(rows_in) / (n - lo)
             if not len(rows_in):
                 row.update({f"{group}: Q(s, mu)": None, f"{group}: Q(s, a)": None, f"{group}: return": None})
                 continue

@@ -49,15 +49,27 @@ def stage_rows(run_dir: Path, task: str | None, episodes: int, seed: int = 40_00
     head = run.intentional_index if task is None else run.head_index(task)
     colours = list(config.colours)
     pad = np.array(config.pad_xy)
-    spots = [tuple(pad + np.array(s)) for s in SPOTS[:len(colours)]]
     if len(colours) > len(SPOTS):
         raise ValueError(f"pad_stages places at most {len(SPOTS)} blocks at the pad; the scene has {len(colours)}")
+    spots = [tuple(pad + np.array(s)) for s in SPOTS[:len(colours)]]
     zero = np.zeros(env.action_space.shape, dtype=env.action_space.dtype)
     reach = config.fist_radius + max(b.radius_xy for b in config.blocks) + 0.01
 
     def at_pad() -> int:
         pos = scene.positions()
         return sum(np.linalg.norm(pos[c][:2] - pad) < config.eps_near for c in colours)
+
+    def play(layout: dict, act) -> tuple[int, list[float], int]:
+        """One episode from `layout` with actions `act(obs)`: blocks at the pad at its start, the
+        head's rewards, blocks at the pad at its end."""
+        obs, _ = env.reset(seed=None, options=layout)
+        first, rewards = at_pad(), []
+        for _ in range(env.episode_steps):
+            obs, _, terminated, truncated, info = env.step(act(obs))
+            rewards.append(float(info["rewards"][head]))
+            if terminated or truncated:
+                break
+        return first, rewards, at_pad()
 
     rows = []
     for j in range(len(colours) + 1):
@@ -67,7 +79,7 @@ def stage_rows(run_dir: Path, task: str | None, episodes: int, seed: int = 40_00
             moved = rng.choice(len(colours), size=j, replace=False)
             options = {colours[m]: spots[k] for k, m in enumerate(moved)}
             for attempt in range(100):
-                obs, _ = env.reset(seed=int(rng.integers(2**31)))
+                env.reset(seed=int(rng.integers(2**31)))
                 fist = scene.positions()["fist"][:2]
                 if all(np.linalg.norm(fist - np.array(p)) > reach for p in options.values()):
                     break
@@ -75,23 +87,12 @@ def stage_rows(run_dir: Path, task: str | None, episodes: int, seed: int = 40_00
                 raise ValueError("could not draw a fist position clear of the blocks at the pad")
             layout = {**{c: tuple(scene.positions()[c][:2]) for c in colours if c not in options}, **options,
                       "fist": tuple(fist)}
-            for policy in ("head", "rest"):
-                obs, info = env.reset(seed=None, options=layout)
-                if policy == "head":
-                    start.append(at_pad())
-                rewards = []
-                for _ in range(env.episode_steps):
-                    action = run.learner.act(obs[None], head)[0] if policy == "head" else zero
-                    obs, _, terminated, truncated, info = env.step(action)
-                    rewards.append(float(info["rewards"][head]))
-                    if terminated or truncated:
-                        break
-                if policy == "rest":
-                    at_rest.append(np.mean(rewards))
-                    continue
-                reward.append(np.mean(rewards))
-                success.append(rewards[-1] > 0)
-                end.append(at_pad())
+            first, rewards, last = play(layout, lambda obs: run.learner.act(obs[None], head)[0])
+            start.append(first)
+            reward.append(np.mean(rewards))
+            success.append(rewards[-1] > 0)
+            end.append(last)
+            at_rest.append(np.mean(play(layout, lambda obs: zero)[1]))
         rows.append({"blocks started at the pad": j, "mean reward": float(np.mean(reward)),
                      "ends rewarded": float(np.mean(success)), "at the pad at the start": float(np.mean(start)),
                      "at the pad at the end": float(np.mean(end)), "fist at rest: mean reward": float(np.mean(at_rest))})

@@ -245,16 +245,24 @@ class ReplayBuffer:
         }
 
     @staticmethod
-    def stored_rewards(state: dict[str, Any]) -> np.ndarray:
-        """The rewards (N, K) of a `state_dict()`'s transitions, oldest first (a full ring's
-        storage order starts at its write position)."""
+    def stored_transitions(state: dict[str, Any]) -> dict[str, np.ndarray | None]:
+        """The obs (N, obs_dim), action (N, A), rewards (N, K) and `last` flags (N,) of a
+        `state_dict()`'s transitions, oldest first (a full ring's storage order starts at its
+        write position); `last` is None in a state written before that column existed."""
         obs_dim, action_dim, k = (int(x) for x in state["dims"])
         data = state["data"]
         data = data.numpy() if isinstance(data, torch.Tensor) else np.asarray(data, dtype=np.float32)
-        rewards = data[:, obs_dim + action_dim:obs_dim + action_dim + k]  # the column layout of __init__
-        if len(rewards) == int(state["capacity"]):
-            rewards = np.roll(rewards, -int(state["pos"]), axis=0)
-        return rewards
+        if len(data) == int(state["capacity"]):
+            data = np.roll(data, -int(state["pos"]), axis=0)
+        cols = np.cumsum([0, obs_dim, action_dim, k])  # the column layout of __init__
+        has_last = data.shape[1] == 2 * obs_dim + action_dim + k + 2
+        return {"obs": data[:, cols[0]:cols[1]], "action": data[:, cols[1]:cols[2]],
+                "rewards": data[:, cols[2]:cols[3]], "last": data[:, -1] > 0 if has_last else None}
+
+    @staticmethod
+    def stored_rewards(state: dict[str, Any]) -> np.ndarray:
+        """The rewards (N, K) of a `state_dict()`'s transitions, oldest first."""
+        return ReplayBuffer.stored_transitions(state)["rewards"]
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
         """Restore `state_dict()`'s contents; a buffer of other sizes raises ValueError."""
