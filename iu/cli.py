@@ -40,10 +40,10 @@ def _cmd_train(args: argparse.Namespace, agent_fields, train_fields) -> int:
     if args.resume:
         config = load_run_config(args.resume)
         changed = overrides(args, train_fields)
-        allowed = {"steps", "threads"}  # threads: how it runs, not what it learns
+        allowed = {"steps", "threads", "eval_compose"}  # how it runs and is tested, not what it learns
         if set(changed) - allowed or overrides(args, agent_fields) or args.agent_preset is not None:
-            raise ValueError("with --resume only --steps (or --full) and --threads may be given; the rest is "
-                             "the run's own config")
+            raise ValueError("with --resume only --steps (or --full), --threads and --eval-compose may be given; "
+                             "the rest is the run's own config")
         if args.full:
             from iu.experiments import presets
 
@@ -58,32 +58,38 @@ def _cmd_train(args: argparse.Namespace, agent_fields, train_fields) -> int:
 
 
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from iu.experiments.evaluate import Evaluator
+    from iu.experiments.evaluate import ComposedPolicy, Evaluator
     from iu.experiments.run import load_run
 
     import torch
 
+    if args.scripted and args.compose is not None:
+        raise ValueError("--compose plays a run's heads; the scripted pusher has none")
     if args.scripted:
         return _cmd_eval_scripted(args)
     if args.run is None:
         raise ValueError("give a run folder (iu eval DIR), or --scripted --experiment NAME")
     if args.experiment or args.task:
         raise ValueError("--experiment and --task go with --scripted; a run folder's heads are its own")
+    if args.compose is not None and args.compose < 1:
+        raise ValueError(f"--compose holds each choice for STEPS >= 1 steps, got {args.compose}")
     run = load_run(args.run)
     evaluator = Evaluator(run.make_env, len(run.task_names), run.intentional_index,
                           args.episodes, args.intentional_episodes, threads=torch.get_num_threads())
-    result = evaluator.run(run.learner.act, seed=args.seed)
+    policy = run.learner.act if args.compose is None else ComposedPolicy(run.learner, args.compose)
+    result = evaluator.run(policy, seed=args.seed)
     if args.json:
         rows = [
             {"task": name, "test_reward": float(r), "success": float(s), "episodes": int(n),
              "intentional": i == run.intentional_index}
             for i, (name, r, s, n) in enumerate(zip(run.task_names, result.reward, result.success, result.episodes))
         ]
-        print(json.dumps({"run": str(run.path), "step": run.step, "heads": rows}, indent=2))
+        print(json.dumps({"run": str(run.path), "step": run.step, "compose": args.compose, "heads": rows}, indent=2))
         return 0
     width = max(len(n) for n in run.task_names) + 2
+    played = "" if args.compose is None else f", composed: each head's critic picks the acting head every {args.compose} steps"
     print(f"# {run.path}  step {run.step}  ({args.episodes} episodes a head, "
-          f"{args.intentional_episodes} for the intentional head, marked *)")
+          f"{args.intentional_episodes} for the intentional head, marked *{played})")
     print(f"{'task':<{width}} {'test_reward':>11} {'success':>8}")
     for i, (name, r, s) in enumerate(zip(run.task_names, result.reward, result.success)):
         mark = "*" if i == run.intentional_index else ""
@@ -126,16 +132,20 @@ def _cmd_video(args: argparse.Namespace) -> int:
     for flag in ("task", "out"):
         if getattr(args, flag) is not None and not getattr(args, flag).strip():
             raise ValueError(f"--{flag} must not be empty")
+    if args.compose is not None and args.compose < 1:
+        raise ValueError(f"--compose holds each choice for STEPS >= 1 steps, got {args.compose}")
     run = load_run(args.run)
     if args.task is None:
         task = run.task_names[run.intentional_index]
     else:  # the head's own name, so that every spelling of a task names one file
         task = run.task_names[run.head_index(args.task)]
-    stem = Path(args.run) / ("video-" + "".join(c if c.isalnum() else "_" for c in task).strip("_"))
+    stem = Path(args.run) / ("video-" + "".join(c if c.isalnum() else "_" for c in task).strip("_")
+                             + ("" if args.compose is None else f"-composed{args.compose}"))
     if args.strip:
-        out = write_strip(run, task, args.out or stem.with_suffix(".png"), seed=args.seed)
+        out = write_strip(run, task, args.out or stem.with_suffix(".png"), seed=args.seed, compose=args.compose)
     else:
-        out = write_video(run, task, args.out or stem.with_suffix(".mp4"), seed=args.seed, camera=args.camera)
+        out = write_video(run, task, args.out or stem.with_suffix(".mp4"), seed=args.seed, camera=args.camera,
+                          compose=args.compose)
     print(out)
     return 0
 
@@ -181,6 +191,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str], list[str]]:
     p.add_argument("--intentional-episodes", type=int, default=50,
                    help="test episodes of the intentional head (default 50)")
     p.add_argument("--seed", type=int, default=12345, help="seed of the test scenes")
+    p.add_argument("--compose", type=int, metavar="STEPS",
+                   help="play each head's task with the heads composed: every STEPS steps its critic picks "
+                   "the head whose action it values most, argmax_j Q_i(s, mu_j(s)), and that head acts")
     p.add_argument("--json", action="store_true", help="machine-readable output")
 
     p = sub.add_parser("video", help="an MP4 (or --strip, a PNG film strip) of one head acting")
@@ -190,6 +203,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str], list[str]]:
     p.add_argument("--out", help="output file (default: in the run folder)")
     p.add_argument("--seed", type=int, default=0, help="seed of the scene")
     p.add_argument("--camera", default="angled", choices=["top", "angled"], help="camera of the video")
+    p.add_argument("--compose", type=int, metavar="STEPS",
+                   help="the head's task played with the heads composed by its critic, a choice every STEPS "
+                   "steps (as iu eval --compose)")
 
     from iu.experiments import plots, sweep
 

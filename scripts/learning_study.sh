@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # One run of the learning study (docs/learning.md): a named agent variant on fig3-left (or another
 # experiment), one seed, with the study's fixed protocol (evaluated every 10k steps, 50 test
-# episodes of the intentional head, 10 of every other head, float32, one torch thread). A run
-# folder that exists is resumed.
+# episodes of the intentional head, 10 of every other head, each also played composed from all the
+# heads by its critic every 10 steps, float32, one torch thread). A run folder that exists is
+# resumed (and from then on also evaluated composed).
 #   scripts/learning_study.sh VARIANT TASKS SEED STEPS [EXPERIMENT]   e.g. td3hp-n5-clip 18 0 100000
 # The default agent's runs (variant default, or default-SCHEDULE: following that behaviour schedule)
 # go where `iu sweep --experiment EXPERIMENT --precision float32 --out sweeps/default/EXPERIMENT`
@@ -51,9 +52,9 @@ else
 fi
 export OMP_NUM_THREADS=1
 if [ -f "$out/checkpoint.pt" ]; then
-  exec "$root/.venv/bin/iu" train --resume "$out" --steps "$steps" --threads 1
+  exec "$root/.venv/bin/iu" train --resume "$out" --steps "$steps" --threads 1 --eval-compose 10
 fi
 # shellcheck disable=SC2086
 exec "$root/.venv/bin/iu" train --experiment "$experiment" --tasks "$tasks" --seed "$seed" --steps "$steps" \
-  --eval-every 10000 --eval-episodes 10 --eval-episodes-intentional 50 --precision float32 --threads 1 \
+  --eval-every 10000 --eval-episodes 10 --eval-episodes-intentional 50 --eval-compose 10 --precision float32 --threads 1 \
   $flags --out "$out"

@@ -7,6 +7,7 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import torch
 
@@ -161,6 +162,28 @@ def test_resume_extends_a_run(trained_run, capsys):
     assert main(["train", "--resume", str(trained_run), "--steps", "800", "--threads", "2", "--quiet"]) == 0
 
 
+def test_eval_compose_plays_every_head_composed_and_resume_can_add_it_to_evaluations(trained_run, tmp_path, capsys):
+    import shutil
+
+    assert main(["eval", str(trained_run), "--episodes", "1", "--intentional-episodes", "1", "--compose", "5",
+                 "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["compose"] == 5 and len(out["heads"]) == 6
+    assert all(0 <= h["test_reward"] <= 1 for h in out["heads"])
+    for bad, message in ((["--compose", "0"], "STEPS >= 1"), (["--scripted", "--compose", "3"], "no heads|has none")):
+        assert main(["eval", str(trained_run), *bad]) == 2
+        assert re.search(message, capsys.readouterr().err)
+    run = tmp_path / "run"
+    shutil.copytree(trained_run, run)
+    step = json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])["step"]
+    assert main(["train", "--resume", str(run), "--steps", str(step + 200), "--eval-compose", "5", "--quiet"]) == 0
+    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    assert "composed_test_reward" not in rows[-2] and len(rows[-1]["composed_test_reward"]) == 6
+    choices = np.array(rows[-1]["composed_choices"])  # (own head, chosen head): one episode a head
+    assert choices.shape == (6, 6) and choices.sum(1).tolist() == [200 // 5] * 6  # a choice every 5 of 200 steps
+    assert json.loads((run / "config.json").read_text())["eval_compose"] == 5
+
+
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")
 def test_a_gpu_run_is_evaluated_on_the_cpu_of_a_machine_without_one(trained_run, tmp_path, capsys):
     import shutil
@@ -189,6 +212,26 @@ def test_video_and_strip(trained_run, tmp_path):
     assert image.ndim == 3 and image.shape[1] > image.shape[0] and image.std() > 1
 
 
+def test_a_composed_strip_holds_each_acting_head_for_its_steps(trained_run, tmp_path, capsys):
+    import imageio.v3 as iio
+
+    from iu.experiments.run import load_run
+    from iu.experiments.video import rollout
+
+    run = load_run(trained_run)
+    *_, acting = rollout(run, 0, seed=4, render=False, compose=7)
+    assert len(acting) == 200 and all(acting[t] == acting[t - t % 7] for t in range(200))
+    obs, _ = run.make_env().reset(seed=4)
+    assert acting[0] == run.learner.critic_choice(obs[None], [0])[0]
+    *_, own = rollout(run, 0, seed=4, render=False)
+    assert own == [0] * 200
+    png = tmp_path / "c.png"
+    assert main(["video", str(trained_run), "--strip", "--compose", "7", "--out", str(png)]) == 0
+    assert iio.imread(png).std() > 1
+    assert main(["video", str(trained_run), "--compose", "0"]) == 2
+    assert "STEPS >= 1" in capsys.readouterr().err
+
+
 def test_video_of_an_unknown_task_is_a_clear_error(trained_run, capsys):
     assert main(["video", str(trained_run), "--task", "near(fist, green)"]) == 2
     err = capsys.readouterr().err
@@ -202,7 +245,7 @@ def test_every_spelling_of_a_task_names_one_video_file(trained_run, tmp_path, mo
     import iu.experiments.video as video
 
     written = []
-    monkeypatch.setattr(video, "write_strip", lambda run, task, out, seed: written.append((task, out)) or out)
+    monkeypatch.setattr(video, "write_strip", lambda run, task, out, seed, **kw: written.append((task, out)) or out)
     for spelling in ("near(red,blue)", "near(red, blue)", " near( red , blue ) "):
         assert main(["video", str(trained_run), "--task", spelling, "--strip"]) == 0
     assert len({out for _, out in written}) == 1 and written[0][0] == "near(red, blue)"

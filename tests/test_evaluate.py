@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from iu.experiments.evaluate import Evaluator
+from iu.experiments.evaluate import ComposedPolicy, Evaluator, random_choice
 from iu.playroom import PlayroomEnv
 
 TASKS = ["near(red, blue)", "near(fist, red)", "near(fist, blue)"]
@@ -58,3 +58,87 @@ def test_an_environment_error_in_a_stepping_thread_is_raised_to_the_caller():
 def test_bad_thread_counts_are_refused(threads):
     with pytest.raises(ValueError, match="threads"):
         Evaluator(make_env, len(TASKS), intentional=0, threads=threads)
+
+
+class ChoosingLearner:
+    """A stand-in learner for ComposedPolicy: its critic chooses head (h + t) % 3 for a row of
+    head h at its t-th choice, and its actor's action names the head that acts."""
+
+    num_heads = 3
+
+    def __init__(self):
+        self.choices = 0
+
+    def critic_choice(self, obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
+        self.choices += 1
+        return (np.asarray(heads) + self.choices - 1) % self.num_heads
+
+    def act(self, obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
+        return np.stack([np.asarray(heads, dtype=np.float32)] * 2, axis=1)
+
+
+def test_a_composed_policy_holds_each_choice_of_the_critic_for_its_steps():
+    learner = ChoosingLearner()
+    policy = ComposedPolicy(learner, steps=3)
+    heads = np.array([0, 1, 2, 2])
+    acting = [policy(np.zeros((4, 6)), heads)[:, 0].astype(int).tolist() for _ in range(7)]
+    assert learner.choices == 3  # at steps 0, 3 and 6
+    assert acting == [[0, 1, 2, 2]] * 3 + [[1, 2, 0, 0]] * 3 + [[2, 0, 1, 1]]
+    # counts[own head, chosen head]: each row's three choices
+    assert policy.counts.tolist() == [[1, 1, 1], [1, 1, 1], [2, 2, 2]]
+
+
+@pytest.mark.parametrize("steps", [0, -2, 1.5, True])
+def test_a_composed_policy_needs_a_positive_whole_number_of_steps(steps):
+    with pytest.raises(ValueError, match="steps >= 1"):
+        ComposedPolicy(ChoosingLearner(), steps)
+
+
+def test_a_composition_whose_critics_choose_their_own_heads_is_the_heads_own_evaluation():
+    class OwnChoice(ChoosingLearner):
+        def critic_choice(self, obs, heads):
+            return np.asarray(heads)
+
+        def act(self, obs, heads):
+            return globals()["act"](obs, heads)
+
+    evaluator = Evaluator(make_env, len(TASKS), intentional=0, episodes=2, intentional_episodes=2)
+    plain = evaluator.run(act, seed=5)
+    composed = evaluator.run(ComposedPolicy(OwnChoice(), steps=4), seed=5)
+    np.testing.assert_array_equal(composed.reward, plain.reward)
+    np.testing.assert_array_equal(composed.success, plain.success)
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_critic_choice_is_each_rows_own_critics_argmax_over_every_heads_action(masked):
+    import torch
+
+    from iu.agent import AgentConfig, make_learner
+
+    K, obs_dim, action_dim = 4, 6, 2
+    masks = np.array([[1, 1, 0, 0, 1, 1], [1, 1, 1, 1, 0, 0], [0, 0, 1, 1, 1, 1], [1, 1, 1, 1, 1, 1]], dtype=np.float32)
+    config = AgentConfig(actor_hidden=16, critic_hidden=24, head_inputs="task" if masked else "all")
+    learner = make_learner(config, obs_dim, action_dim, K, seed=2, input_masks=masks if masked else None)
+    obs = np.random.default_rng(0).normal(size=(40, obs_dim)).astype(np.float32) * 3
+    heads = np.arange(40) % K
+    chosen = learner.critic_choice(obs, heads)
+    s = learner.state
+    with torch.no_grad():  # the reference: one row, one candidate action at a time
+        for n in range(len(obs)):
+            x = torch.from_numpy(obs[n:n + 1])
+            q = [s.critic(x, s.actor(x)[:, j])[0, heads[n]].item() for j in range(K)]
+            assert chosen[n] == int(np.argmax(q))
+    assert len(set(chosen.tolist())) > 1  # the choice depends on the row
+    with pytest.raises(ValueError, match="one entry per row"):
+        learner.critic_choice(obs, heads[:3])
+    with pytest.raises(ValueError, match=r"heads must be in \[0, 4\)"):
+        learner.critic_choice(obs, heads + 1)
+
+
+def test_a_random_composition_draws_every_head_and_ignores_the_critics():
+    learner = ChoosingLearner()
+    policy = ComposedPolicy(learner, steps=2, choose=random_choice(3, seed=0))
+    for _ in range(200):
+        policy(np.zeros((5, 6)), np.zeros(5, dtype=int))
+    assert learner.choices == 0
+    assert policy.counts[0].sum() == 500 and policy.counts[0].min() > 130 and policy.counts[1:].sum() == 0

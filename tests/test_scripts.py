@@ -250,3 +250,43 @@ def test_critic_values_splits_replayed_states_by_reward(tmp_path: Path, capsys) 
     printed = capsys.readouterr().out
     assert "| near(red, blue) |" in printed and out.read_text() == printed
     assert script["main"]([str(tmp_path / "missing")]) == 2 and "critic_values:" in capsys.readouterr().err
+
+
+def test_composition_plays_each_head_three_ways_on_the_eval_scenes(tmp_path: Path, monkeypatch, capsys) -> None:
+    """The own-actor column is `iu eval`'s; a critic that picks each row's own head gives that
+    column again; a missing run and bad --steps are clear errors."""
+    import iu.experiments.run as run_module
+    from iu.agent import AgentConfig
+    from iu.experiments.evaluate import Evaluator
+    from iu.experiments.train import TrainConfig, train
+
+    run = train(TrainConfig(experiment="fig5-left", tasks=7, steps=200, eval_every=200, eval_episodes=1,
+                            eval_episodes_intentional=1, threads=1, out=str(tmp_path / "k7-fixed-s0"),
+                            agent=AgentConfig(warmup=100, replay_size=1000)), progress=False)
+    script = runpy.run_path(str(SCRIPTS / "composition.py"))
+    m = script["measure"](run, [3], episodes=1, intentional_episodes=2, seed=9)
+    assert list(m["columns"]) == ["own actor", "critic, 3", "random, 3"] and m["step"] == 200
+    loaded = run_module.load_run(run)
+    plain = Evaluator(loaded.make_env, 7, loaded.intentional_index, 1, 2).run(loaded.learner.act, seed=9)
+    np.testing.assert_array_equal(m["columns"]["own actor"][0], plain.reward)
+    for reward, success in m["columns"].values():
+        assert ((0 <= reward) & (reward <= 1)).all() and ((0 <= success) & (success <= 1)).all()
+    real_load = run_module.load_run
+
+    def load_own_choice(path):
+        loaded = real_load(path)
+        loaded.learner.critic_choice = lambda obs, heads: np.asarray(heads)
+        return loaded
+
+    monkeypatch.setattr(run_module, "load_run", load_own_choice)
+    own = script["measure"](run, [3], episodes=1, intentional_episodes=2, seed=9)
+    np.testing.assert_array_equal(own["columns"]["critic, 3"][0], own["columns"]["own actor"][0])
+    monkeypatch.setattr(run_module, "load_run", real_load)
+    out = tmp_path / "composition.md"
+    assert script["main"]([str(run), "--steps", "4", "--episodes", "1", "--intentional-episodes", "1",
+                           "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| gather_to_pad* |" in printed and "critic, 4" in printed and out.read_text() == printed
+    assert script["main"]([str(tmp_path / "missing")]) == 2 and "composition:" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        script["main"]([str(run), "--steps", "0"])

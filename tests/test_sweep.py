@@ -82,7 +82,8 @@ def test_plan(tmp_path: Path) -> None:
     assert all(Path(r.out).parent == tmp_path for r in runs)
     assert [(r.tasks, r.seed, r.schedule) for r in runs][:3] == [(1, 0, "fixed"), (6, 0, "fixed"), (18, 0, "fixed")]
     assert {r.threads for r in runs} == {max(1, (os.cpu_count() or 1) // 2)}
-    assert all(r.steps == 20_000 and r.eval_episodes_intentional == 50 for r in runs)
+    assert all(r.steps == 20_000 and r.eval_episodes_intentional == 50 and r.eval_compose == 0 for r in runs)
+    assert {r.eval_compose for r in plan(SweepConfig(experiment="fig3-left", seeds=1, eval_compose=10))} == {10}
     runs = plan(SweepConfig(experiment="fig5-left", seeds=1, tasks=[43], schedules=["fixed", "adaptive"]))
     assert [r.out for r in runs] == ["sweeps/fig5-left/k43-fixed-s0", "sweeps/fig5-left/k43-adaptive-s0"]
     assert SweepConfig().resolved().tasks == [1, 6, 18]
@@ -118,6 +119,7 @@ def test_a_sweep_resolves_one_precision_for_all_its_runs(tmp_path: Path, monkeyp
     ({"steps": 0}, "steps"),
     ({"eval_every": 150}, "multiple of the episode length"),
     ({"eval_episodes": 0}, "eval_episodes"),
+    ({"eval_compose": -1}, "eval_compose"),
     ({"workers": 0}, "workers"),
     ({"ray": ""}, "ray"),
     pytest.param({"agent": AgentConfig(device="cuda", warmup=100)}, "--device: device 'cuda' is not available here",
@@ -257,6 +259,8 @@ def test_other_configuration_in_folder_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match=r"agent.n_step=5 \(asked: 1\).*\(--agent default continues it\)"):
         run_sweep(small(tmp_path, tasks=[1], seeds=1, agent=agent_config("paper", warmup=100)),
                   progress=False, train_fn=fake_train)
+    # How a run is tested is not what it learns: a composed evaluation may be added to it.
+    run_sweep(small(tmp_path, tasks=[1], seeds=1, eval_compose=10), progress=False, train_fn=fake_train)
     assert len(calls(tmp_path)) == 1
 
 

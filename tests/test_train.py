@@ -193,6 +193,8 @@ def test_a_non_empty_folder_is_not_overwritten(tmp_path):
         (dict(intentional=" "), "--intentional must not be empty"),
         (dict(tasks=2, task_list="near(fist, red); near(fist,red)"), "twice"),
         (dict(schedule="sometimes"), "schedule"),
+        (dict(eval_compose=-1), "eval_compose must be a whole number"),
+        (dict(eval_compose=2.5), "eval_compose must be a whole number"),
         (dict(task_list="near(red, purple"), "position"),
         pytest.param(dict(agent=AgentConfig(device="cuda", warmup=100)), "device 'cuda' is not available",
                      marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),

@@ -463,6 +463,23 @@ class Learner:
         s = self.state
         return s.critic(x, s.actor(x)).float().cpu().numpy()
 
+    @torch.inference_mode()
+    def critic_choice(self, obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
+        """(N,): for row n, the head j whose greedy action head `heads[n]`'s critic values most,
+        `argmax_j Q_h(s, mu_j(s))` with h = heads[n] (every head's action at every row, each
+        scored by the row's own critic: N * K critic rows)."""
+        heads = np.asarray(heads, dtype=np.int64).reshape(-1)
+        x = self._obs(obs)
+        if len(heads) != len(x):
+            raise ValueError(f"heads must have one entry per row ({len(x)}), got {len(heads)}")
+        if len(heads) and (heads.min() < 0 or heads.max() >= self.num_heads):
+            raise ValueError(f"heads must be in [0, {self.num_heads}), got {heads.min()}..{heads.max()}")
+        s, N, K = self.state, len(x), self.num_heads
+        actions = s.actor(x)  # (N, K, A)
+        q = s.critic(x.repeat_interleave(K, 0), actions.reshape(N * K, -1)).reshape(N, K, K)
+        own = torch.as_tensor(heads, device=q.device)
+        return q[torch.arange(N, device=q.device), :, own].argmax(1).cpu().numpy()
+
     # ------------------------------------------------------------------ checkpoints
 
     def state_dict(self) -> dict[str, Any]:

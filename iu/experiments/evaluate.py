@@ -107,3 +107,40 @@ class Evaluator:
             rate[h] = success[mask].mean()
             episodes[h] = mask.sum()
         return EvalResult(self.task_names, reward, rate, episodes)
+
+
+class ComposedPolicy:
+    """An `act` for `Evaluator.run` that plays each head's task by composing the heads: every
+    `steps` steps, for each row, the head that the row's own critic values most
+    (`Learner.critic_choice`: `argmax_j Q_i(s, mu_j(s))`) is chosen and its greedy actor acts until
+    the next choice. A head's own actor never needs to have learned its task: only its critic
+    does, to rank the other heads' actions. Switching at every step (`steps` 1) lets the heads'
+    intentions interleave, so a choice is held for `steps` steps, as the segment schedule holds a
+    head. Its step count starts at its first call: use a new one for each `Evaluator.run`.
+
+    `choose(obs, heads) -> chosen heads` replaces the critic's choice (a baseline: a random
+    head, `random_choice`)."""
+
+    def __init__(self, learner, steps: int, choose: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None):
+        if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
+            raise ValueError(f"a composed policy holds each choice for steps >= 1, got {steps!r}")
+        self.learner, self.steps, self.t = learner, int(steps), 0
+        self.choose = learner.critic_choice if choose is None else choose
+        self.chosen: np.ndarray | None = None
+        self.counts: np.ndarray | None = None  # (K own heads, K chosen heads): choices made
+
+    def __call__(self, obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
+        if self.t % self.steps == 0:
+            self.chosen = np.asarray(self.choose(obs, heads))
+            if self.counts is None:
+                self.counts = np.zeros((self.learner.num_heads,) * 2, dtype=np.int64)
+            np.add.at(self.counts, (np.asarray(heads), self.chosen), 1)
+        self.t += 1
+        return self.learner.act(obs, self.chosen)
+
+
+def random_choice(num_heads: int, seed: int) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+    """A `choose` for `ComposedPolicy` that ignores the critics: a head drawn uniformly for each
+    row (the segment schedule's choice, without its exploration noise)."""
+    rng = np.random.default_rng(seed)
+    return lambda obs, heads: rng.integers(num_heads, size=len(heads))

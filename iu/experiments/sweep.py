@@ -92,6 +92,9 @@ class SweepConfig:
     """Greedy test episodes per unintentional head at each evaluation."""
     eval_episodes_intentional: int = 50
     """Greedy test episodes of the intentional head at each evaluation."""
+    eval_compose: int = 0
+    """At each evaluation, also test every head composed from all heads by its critic, a choice
+    every this many steps (`TrainConfig.eval_compose`; 0: not tested)."""
     save_replay: bool = True
     """Keep the replay buffer in checkpoints (an exact resume; large for long runs)."""
     workers: int | None = None
@@ -205,6 +208,8 @@ class SweepConfig:
             value = getattr(self, name)
             if _not_int(value) or value < 1:
                 raise ValueError(f"{name} must be at least 1, got {value!r}")
+        if _not_int(self.eval_compose) or self.eval_compose < 0:
+            raise ValueError(f"eval_compose must be a whole number of steps >= 0, got {self.eval_compose!r}")
         if self.workers is not None and (_not_int(self.workers) or self.workers < 1):
             raise ValueError(f"workers must be at least 1, got {self.workers!r}")
         if self.ray is not None and (not isinstance(self.ray, str) or not self.ray.strip()):
@@ -274,7 +279,7 @@ def plan(config: SweepConfig) -> list["TrainConfig"]:
                     runs.append(dataclasses.replace(
                         config._env_run(subset), seed=seed, out=str(Path(config.out) / run_name(count, schedule, seed)),
                         eval_episodes=config.eval_episodes, eval_episodes_intentional=config.eval_episodes_intentional,
-                        schedule=schedule, save_replay=config.save_replay, threads=threads, agent=agent).resolved())
+                        eval_compose=config.eval_compose, schedule=schedule, save_replay=config.save_replay, threads=threads, agent=agent).resolved())
                 continue
             for count in config.tasks:
                 runs.append(TrainConfig(
@@ -286,6 +291,7 @@ def plan(config: SweepConfig) -> list["TrainConfig"]:
                     eval_every=config.eval_every,
                     eval_episodes=config.eval_episodes,
                     eval_episodes_intentional=config.eval_episodes_intentional,
+                    eval_compose=config.eval_compose,
                     schedule=schedule,
                     save_replay=config.save_replay,
                     threads=threads,
@@ -311,7 +317,7 @@ def _sweep_precision(config: SweepConfig, device: str) -> str:
 # --- the state of a run folder -----------------------------------------------------------------
 
 # Fields of a run's config.json that may differ from the sweep's plan without making it another run.
-_FREE_FIELDS = {"steps", "out", "threads", "save_replay", "task_names", "intentional_index"}
+_FREE_FIELDS = {"steps", "out", "threads", "save_replay", "eval_compose", "task_names", "intentional_index"}
 
 
 def _read_json(path: Path) -> Any:
@@ -919,6 +925,9 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="test episodes per unintentional head at each evaluation (default 10)")
     p.add_argument("--eval-episodes-intentional", type=int, default=50, metavar="N",
                    help="test episodes of the intentional head at each evaluation (default 50)")
+    p.add_argument("--eval-compose", type=int, default=0, metavar="STEPS",
+                   help="also test every head composed from all heads: its critic picks the acting head "
+                   "every STEPS steps (default 0: not tested)")
     p.add_argument("--no-save-replay", dest="save_replay", action="store_false",
                    help="leave the replay buffer out of checkpoints (smaller; a resume is then not exact)")
     p.add_argument("--workers", type=int, default=None, metavar="W",
@@ -969,6 +978,7 @@ def config_from_args(args: argparse.Namespace) -> SweepConfig:
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
         eval_episodes_intentional=args.eval_episodes_intentional,
+        eval_compose=args.eval_compose,
         save_replay=args.save_replay,
         workers=args.workers,
         ray=args.ray,

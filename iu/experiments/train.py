@@ -31,7 +31,7 @@ from iu.experiments.checkpoint import (
     save_checkpoint,
     write_json,
 )
-from iu.experiments.evaluate import Evaluator
+from iu.experiments.evaluate import ComposedPolicy, Evaluator
 from iu.experiments.files import CONFIG_NAME, LOCK_NAME, check_run_config, exclusive_lock
 from iu.experiments.metrics import METRICS_NAME, read_metrics_file
 
@@ -64,6 +64,10 @@ class TrainConfig:
     """Greedy test episodes per unintentional head at each evaluation."""
     eval_episodes_intentional: int = 50
     """Greedy test episodes of the intentional head at each evaluation."""
+    eval_compose: int = 0
+    """At each evaluation, also test every head composed from all heads: every this many steps,
+    its critic picks the head whose action it values most and that head's actor acts (metrics'
+    composed_test_reward; 0: not tested)."""
     schedule: str = "fixed"
     """Behaviour schedule: fixed, random-episode, switch-on-success, uniform, segment, adaptive,
     learned."""
@@ -113,6 +117,8 @@ class TrainConfig:
             )
         if self.eval_episodes < 1 or self.eval_episodes_intentional < 1:
             raise ValueError("eval_episodes and eval_episodes_intentional must be at least 1")
+        if isinstance(self.eval_compose, bool) or not isinstance(self.eval_compose, int) or self.eval_compose < 0:
+            raise ValueError(f"eval_compose must be a whole number of steps >= 0, got {self.eval_compose!r}")
         if self.threads < 0:
             raise ValueError(f"threads must be >= 0, got {self.threads}")
         if not 0 <= self.seed < 2 ** 32:
@@ -403,7 +409,13 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         """Test every head, append a metrics row, and checkpoint at an episode boundary."""
         nonlocal evaluations, train_reward_sum, train_steps, followed, losses, loss_counts
         evaluations += 1
-        result = evaluator.run(learner.act, seed=_eval_seed(config.seed, evaluations))
+        test_seed = _eval_seed(config.seed, evaluations)
+        result = evaluator.run(learner.act, seed=test_seed)
+        composed = {}
+        if config.eval_compose:  # the same test scenes, played by the composed policy
+            policy = ComposedPolicy(learner, config.eval_compose)
+            composed = {f"composed_{k}": v for k, v in evaluator.run(policy, seed=test_seed).as_dict().items()}
+            composed["composed_choices"] = policy.counts.tolist()
         wall = wall_offset + time.perf_counter() - start
         row = {
             "step": step,
@@ -415,6 +427,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
             "actor_saturation": learner.actor_saturation(replay.spread_observations(SATURATION_PROBE)) if len(replay)
             else None,
             **result.as_dict(),
+            **composed,
         }
         metrics_rows.append(row)
         with metrics_file.open("a") as handle:
@@ -537,6 +550,8 @@ def _log_tensorboard(writer, row: dict, task_names: list[str], intentional: int)
     for name, reward, success in zip(task_names, row["test_reward"], row["test_success"]):
         writer.add_scalar(f"test_reward/{name}", reward, step)
         writer.add_scalar(f"test_success/{name}", success, step)
+    for name, reward in zip(task_names, row.get("composed_test_reward") or ()):
+        writer.add_scalar(f"composed_test_reward/{name}", reward, step)
     for name, share in zip(task_names, row.get("followed") or ()):
         writer.add_scalar(f"followed/{name}", share, step)
     writer.flush()

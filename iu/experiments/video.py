@@ -6,23 +6,34 @@ from pathlib import Path
 
 import numpy as np
 
+from iu.experiments.evaluate import ComposedPolicy
 from iu.experiments.run import LoadedRun
 
 # Colours of the trajectories, matched to the blocks' names.
 _LINE_COLOURS = {"fist": "black", "pad": "orange"}
 
 
-def rollout(run: LoadedRun, head: int, seed: int, camera: str = "top", render: bool = True):
-    """One greedy episode of `head`: its frames, the xy trajectory of every object, its rewards."""
+def _policy(run: LoadedRun, compose: int | None):
+    """`act(obs, heads)`: the heads' own actors, or with `compose` the heads composed by their
+    critics, a choice every `compose` steps (`ComposedPolicy`)."""
+    return run.learner.act if compose is None else ComposedPolicy(run.learner, compose)
+
+
+def rollout(run: LoadedRun, head: int, seed: int, camera: str = "top", render: bool = True,
+            compose: int | None = None):
+    """One greedy episode of `head` (with `compose`, played composed): its frames, the xy
+    trajectory of every object, its rewards, the environment and the acting head at each step."""
+    act = _policy(run, compose)
     env = run.make_env()
     env.render_mode = "rgb_array"
     obs, _ = env.reset(seed=seed)
-    frames, rewards = [], []
+    frames, rewards, acting = [], [], []
     positions = {name: [xy.copy()] for name, xy in env.positions().items()}
     if render:
         frames.append(env.render_camera(camera))
     for _ in range(env.config.episode_steps):
-        action = run.learner.act(obs[None], np.array([head]))[0]
+        action = act(obs[None], np.array([head]))[0]
+        acting.append(head if compose is None else int(act.chosen[0]))
         obs, _, _, _, info = env.step(action)
         rewards.append(float(info["rewards"][head]))
         for name, xy in env.positions().items():
@@ -30,14 +41,15 @@ def rollout(run: LoadedRun, head: int, seed: int, camera: str = "top", render: b
         if render:
             frames.append(env.render_camera(camera))
     env.close()
-    return frames, {k: np.array(v) for k, v in positions.items()}, np.array(rewards), env
+    return frames, {k: np.array(v) for k, v in positions.items()}, np.array(rewards), env, acting
 
 
-def env_rollout(run: LoadedRun, head: int, seed: int) -> tuple[list[np.ndarray], int]:
-    """One greedy episode of `head` in an --env run's environment, rendered as rgb_array: its
-    frames and the env's frame rate."""
+def env_rollout(run: LoadedRun, head: int, seed: int, compose: int | None = None) -> tuple[list[np.ndarray], int]:
+    """One greedy episode of `head` (with `compose`, played composed) in an --env run's
+    environment, rendered as rgb_array: its frames and the env's frame rate."""
     from iu.experiments.train import make_env_factory
 
+    act = _policy(run, compose)
     env = make_env_factory(run.config, render_mode="rgb_array")()
     obs, _ = env.reset(seed=seed)
     frames = [env.render()]
@@ -46,7 +58,7 @@ def env_rollout(run: LoadedRun, head: int, seed: int) -> tuple[list[np.ndarray],
         raise ValueError(f"--env {run.config.env} does not render rgb_array frames (render() gave "
                          f"{type(frames[0]).__name__})")
     for _ in range(env.episode_steps):
-        obs, _, terminated, truncated, _ = env.step(run.learner.act(obs[None], np.array([head]))[0])
+        obs, _, terminated, truncated, _ = env.step(act(obs[None], np.array([head]))[0])
         frames.append(env.render())
         if terminated or truncated:
             break
@@ -56,16 +68,17 @@ def env_rollout(run: LoadedRun, head: int, seed: int) -> tuple[list[np.ndarray],
 
 
 def write_video(run: LoadedRun, task: str, out: str | Path, seed: int = 0, camera: str = "angled",
-                fps: int | None = None) -> Path:
-    """An MP4 of the head of `task` acting greedily for one episode."""
+                fps: int | None = None, compose: int | None = None) -> Path:
+    """An MP4 of the head of `task` acting greedily for one episode (with `compose`: the heads
+    composed by its critic, a choice every `compose` steps)."""
     import imageio.v2 as imageio
 
     head = run.head_index(task)
     if run.config.env is not None:
-        frames, fps_env = env_rollout(run, head, seed)
+        frames, fps_env = env_rollout(run, head, seed, compose)
         fps = fps or fps_env
     else:
-        frames, _, rewards, env = rollout(run, head, seed, camera)
+        frames, _, rewards, env, _ = rollout(run, head, seed, camera, compose=compose)
         fps = fps or int(round(1.0 / env.config.control_dt))
     out = _checked_out(out, ".mp4")
     tmp = out.with_name(f".{out.stem}.partial.mp4")
@@ -77,8 +90,9 @@ def write_video(run: LoadedRun, task: str, out: str | Path, seed: int = 0, camer
 
 
 def write_strip(run: LoadedRun, task: str, out: str | Path, seed: int = 0, frames_shown: int = 8,
-                camera: str = "top") -> Path:
-    """A PNG film strip of the episode with the xy trajectories of fist and blocks under it."""
+                camera: str = "top", compose: int | None = None) -> Path:
+    """A PNG film strip of the episode with the xy trajectories of fist and blocks under it
+    (with `compose`: played composed, each frame titled with the head acting then)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -88,7 +102,7 @@ def write_strip(run: LoadedRun, task: str, out: str | Path, seed: int = 0, frame
     if run.config.env is not None:
         raise ValueError("--strip draws the playroom's object trajectories; for an --env run write the "
                          "video (without --strip)")
-    frames, positions, rewards, env = rollout(run, head, seed, camera)
+    frames, positions, rewards, env, acting = rollout(run, head, seed, camera, compose=compose)
     out = _checked_out(out, ".png")
     picks = np.linspace(0, len(frames) - 1, frames_shown).round().astype(int)
     fig = plt.figure(figsize=(2.0 * frames_shown, 5.2))
@@ -96,7 +110,10 @@ def write_strip(run: LoadedRun, task: str, out: str | Path, seed: int = 0, frame
     for col, index in enumerate(picks):
         ax = fig.add_subplot(grid[0, col])
         ax.imshow(frames[index])
-        ax.set_title(f"t = {index * env.config.control_dt:.1f} s", fontsize=8)
+        title = f"t = {index * env.config.control_dt:.1f} s"
+        if compose is not None:  # the head acting in the step that follows the frame
+            title += f"\n{run.task_names[acting[min(index, len(acting) - 1)]]}"
+        ax.set_title(title, fontsize=6 if compose is not None else 8)
         ax.axis("off")
     ax = fig.add_subplot(grid[1, frames_shown // 4: frames_shown - frames_shown // 4])
     half = env.config.arena_side / 2
@@ -114,7 +131,8 @@ def write_strip(run: LoadedRun, task: str, out: str | Path, seed: int = 0, frame
     ax.set_xlabel("x (m, east)")
     ax.set_ylabel("y (m, north)")
     ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
-    fig.suptitle(f"{run.task_names[head]}: mean reward {rewards.mean():.2f} (step {run.step})")
+    played = "" if compose is None else f", composed by its critic every {compose} steps"
+    fig.suptitle(f"{run.task_names[head]}{played}: mean reward {rewards.mean():.2f} (step {run.step})")
     tmp = out.with_name(f".{out.stem}.partial.png")
     fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
     plt.close(fig)
