@@ -8,9 +8,11 @@ its critic picks, and by heads picked at random.
 Loads each run's checkpoint and plays the test episodes of `iu eval` (the same scenes: `--seed`,
 `--episodes`, `--intentional-episodes`) three ways: each head's own greedy actor (`iu eval`);
 composed by its critic, every STEPS steps the head whose action it values most,
-`argmax_j Q_i(s, mu_j(s))`, acting until the next choice (`iu eval --compose STEPS`); and, as the
-baseline that tells the critic's choice from composition alone, a head drawn uniformly every
-STEPS steps (the segment schedule's choice, greedy). Per head and way: the mean per-step test
+`argmax_j Q_i(s, mu_j(s))`, acting until the next choice (`iu eval --compose STEPS`); the same
+among the other heads only (j != i: a head's critic values its own actor too well where that
+actor has not learned the task); and, as the baseline that tells the critic's choice from
+composition alone, a head drawn uniformly every STEPS steps (the segment schedule's choice,
+greedy). Per head and way: the mean per-step test
 reward (and the share of episodes that end rewarded). Reads the checkpoints only; writes nothing
 but `--out`.
 """
@@ -37,6 +39,8 @@ def measure(run_dir: Path, steps: list[int], episodes: int, intentional_episodes
     for c in steps:
         policies[f"critic, {c}"] = ComposedPolicy(learner, c)
     for c in steps:
+        policies[f"critic, others, {c}"] = ComposedPolicy(learner, c, others_only=True)
+    for c in steps:
         policies[f"random, {c}"] = ComposedPolicy(learner, c, choose=random_choice(K, seed))
     columns = {}
     for label, policy in policies.items():
@@ -49,8 +53,8 @@ def table(run_dir: Path, m: dict, episodes: int, intentional_episodes: int) -> s
     labels = list(m["columns"])
     lines = [f"{run_dir} at step {m['step']:,}: mean test reward per step (share of episodes ending rewarded); "
              f"{intentional_episodes} episodes of the intentional head (*), {episodes} of each other. "
-             "Columns: the head's own actor; composed by its critic, a choice every N steps; a random head "
-             "every N steps.", "",
+             "Columns: the head's own actor; composed by its critic, a choice every N steps; the same among "
+             "the other heads; a random head every N steps.", "",
              "| task | " + " | ".join(labels) + " |", "|---|" + "---:|" * len(labels)]
     for i, name in enumerate(m["names"]):
         mark = "*" if i == m["intentional"] else ""

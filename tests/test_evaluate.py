@@ -69,7 +69,7 @@ class ChoosingLearner:
     def __init__(self):
         self.choices = 0
 
-    def critic_choice(self, obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
+    def critic_choice(self, obs: np.ndarray, heads: np.ndarray, others_only: bool = False) -> np.ndarray:
         self.choices += 1
         return (np.asarray(heads) + self.choices - 1) % self.num_heads
 
@@ -96,7 +96,7 @@ def test_a_composed_policy_needs_a_positive_whole_number_of_steps(steps):
 
 def test_a_composition_whose_critics_choose_their_own_heads_is_the_heads_own_evaluation():
     class OwnChoice(ChoosingLearner):
-        def critic_choice(self, obs, heads):
+        def critic_choice(self, obs, heads, others_only=False):
             return np.asarray(heads)
 
         def act(self, obs, heads):
@@ -122,12 +122,15 @@ def test_critic_choice_is_each_rows_own_critics_argmax_over_every_heads_action(m
     obs = np.random.default_rng(0).normal(size=(40, obs_dim)).astype(np.float32) * 3
     heads = np.arange(40) % K
     chosen = learner.critic_choice(obs, heads)
+    others = learner.critic_choice(obs, heads, others_only=True)
     s = learner.state
     with torch.no_grad():  # the reference: one row, one candidate action at a time
         for n in range(len(obs)):
             x = torch.from_numpy(obs[n:n + 1])
             q = [s.critic(x, s.actor(x)[:, j])[0, heads[n]].item() for j in range(K)]
             assert chosen[n] == int(np.argmax(q))
+            q[heads[n]] = -np.inf
+            assert others[n] == int(np.argmax(q)) != heads[n]
     assert len(set(chosen.tolist())) > 1  # the choice depends on the row
     with pytest.raises(ValueError, match="one entry per row"):
         learner.critic_choice(obs, heads[:3])

@@ -323,3 +323,34 @@ def test_an_out_that_is_a_file_is_a_clear_error(sweep_dir: Path, tmp_path: Path,
         assert main(["plot", str(sweep_dir), "--out", str(out), "--no-scripted"]) == 2
         assert message in capsys.readouterr().err
     assert (tmp_path / "notes.txt").read_text() == "mine"
+
+
+def test_composed_rewards_are_read_where_evaluated_and_drawn_in_the_heads_figure(tmp_path: Path, monkeypatch) -> None:
+    """Rows from before --eval-compose read as NaN; the heads figure draws the composed curve
+    (a dashed line per head) only where it was tested; a malformed row is a clear error."""
+    run = write_run(tmp_path / "k6-fixed-s0", tasks=6, seed=0, steps=800)
+    lines = (run / "metrics.jsonl").read_text().splitlines()
+    rows = [json.loads(l) for l in lines]
+    for row in rows[2:]:
+        row["composed_test_reward"] = [0.5 + 0.01 * h for h in range(6)]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    data = plots.load_run_data(run)
+    assert np.isnan(data.composed[:2]).all() and data.composed[3, 2] == pytest.approx(0.52)
+    assert data.up_to(600).composed.shape == (3, 6)
+    import matplotlib.pyplot as plt
+
+    drawn = []
+
+    def lines_drawn(fig, out_dir, stem):
+        drawn.append([len(ax.lines) for ax in fig.axes if ax.get_visible()])
+        plt.close(fig)
+        return []
+
+    monkeypatch.setattr(plots, "_save", lines_drawn)
+    plots.plot_heads(data, tmp_path)
+    plots.plot_heads(plots.load_run_data(write_run(tmp_path / "k6-fixed-s1", tasks=6, seed=1)), tmp_path)
+    assert drawn == [[3] * 6, [2] * 6]  # curve, first-evaluation line, and the composed curve where tested
+    rows[3]["composed_test_reward"] = [0.5]
+    (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    with pytest.raises(ValueError, match="composed_test_reward"):
+        plots.load_run_data(run)

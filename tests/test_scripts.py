@@ -265,7 +265,7 @@ def test_composition_plays_each_head_three_ways_on_the_eval_scenes(tmp_path: Pat
                             agent=AgentConfig(warmup=100, replay_size=1000)), progress=False)
     script = runpy.run_path(str(SCRIPTS / "composition.py"))
     m = script["measure"](run, [3], episodes=1, intentional_episodes=2, seed=9)
-    assert list(m["columns"]) == ["own actor", "critic, 3", "random, 3"] and m["step"] == 200
+    assert list(m["columns"]) == ["own actor", "critic, 3", "critic, others, 3", "random, 3"] and m["step"] == 200
     loaded = run_module.load_run(run)
     plain = Evaluator(loaded.make_env, 7, loaded.intentional_index, 1, 2).run(loaded.learner.act, seed=9)
     np.testing.assert_array_equal(m["columns"]["own actor"][0], plain.reward)
@@ -275,7 +275,7 @@ def test_composition_plays_each_head_three_ways_on_the_eval_scenes(tmp_path: Pat
 
     def load_own_choice(path):
         loaded = real_load(path)
-        loaded.learner.critic_choice = lambda obs, heads: np.asarray(heads)
+        loaded.learner.critic_choice = lambda obs, heads, others_only=False: np.asarray(heads)
         return loaded
 
     monkeypatch.setattr(run_module, "load_run", load_own_choice)
@@ -290,3 +290,45 @@ def test_composition_plays_each_head_three_ways_on_the_eval_scenes(tmp_path: Pat
     assert script["main"]([str(tmp_path / "missing")]) == 2 and "composition:" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         script["main"]([str(run), "--steps", "0"])
+
+
+def test_gpi_critics_start_as_the_tasks_critic_and_fit_the_tasks_value_under_each_head(tmp_path: Path, capsys) -> None:
+    """Warm-started, every evaluation critic is the task's critic; fitted, they differ by head
+    and lower their TD loss; "the other heads" never chooses the task's own head; a run without
+    a replay and bad --holds are clear errors."""
+    import torch
+
+    from iu.agent import AgentConfig
+    from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from iu.experiments.run import load_run
+    from iu.experiments.train import TrainConfig, train
+
+    run_dir = train(TrainConfig(experiment="fig5-left", tasks=7, steps=400, eval_every=400, eval_episodes=1,
+                                eval_episodes_intentional=1, threads=1, out=str(tmp_path / "k7-fixed-s0"),
+                                agent=AgentConfig(warmup=100, replay_size=1000, head_inputs="task")), progress=False)
+    script = runpy.run_path(str(SCRIPTS / "gpi_critics.py"))
+    run, state = load_run(run_dir), load_checkpoint(run_dir / CHECKPOINT_NAME)["replay"]
+    task = run.intentional_index
+    obs = run.learner._obs(np.asarray(state["data"][:50, :run.learner.obs_dim]))
+    action = torch.rand(50, 2) * 2 - 1
+    start, _ = script["fit_task_critics"](run, state, task, 0, 32, "task")
+    with torch.no_grad():
+        own = run.learner.state.critic(obs, action)[:, task]
+        np.testing.assert_allclose(start(obs, action).numpy(), own[:, None].expand(-1, 7).numpy(), rtol=1e-5, atol=1e-5)
+    _, first = script["fit_task_critics"](run, state, task, 1, 256, "fresh")
+    fitted, last = script["fit_task_critics"](run, state, task, 300, 256, "fresh")
+    assert last < first
+    with torch.no_grad():
+        assert fitted(obs, run.learner.state.actor(obs)).std(1).mean() > 0  # one value per head's policy
+    choose = script["gpi_choice"](run.learner, fitted, task, others_only=True)
+    assert task not in choose(np.asarray(state["data"][:200, :run.learner.obs_dim]), np.full(200, task))
+    out = tmp_path / "gpi.md"
+    assert script["main"]([str(run_dir), "--updates", "3", "--holds", "2", "--episodes", "1", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| the other heads | 2 |" in printed and "| every head | 2 |" in printed and out.read_text() == printed
+    no_replay = train(TrainConfig(experiment="fig5-left", tasks=7, steps=200, eval_every=200, eval_episodes=1,
+                                  eval_episodes_intentional=1, threads=1, out=str(tmp_path / "no-replay"),
+                                  save_replay=False, agent=AgentConfig(warmup=100, replay_size=1000)), progress=False)
+    assert script["main"]([str(no_replay)]) == 2 and "holds no replay" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        script["main"]([str(run_dir), "--holds", "x"])

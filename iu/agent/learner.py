@@ -464,21 +464,29 @@ class Learner:
         return s.critic(x, s.actor(x)).float().cpu().numpy()
 
     @torch.inference_mode()
-    def critic_choice(self, obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
+    def critic_choice(self, obs: np.ndarray, heads: np.ndarray, others_only: bool = False) -> np.ndarray:
         """(N,): for row n, the head j whose greedy action head `heads[n]`'s critic values most,
         `argmax_j Q_h(s, mu_j(s))` with h = heads[n] (every head's action at every row, each
-        scored by the row's own critic: N * K critic rows)."""
+        scored by the row's own critic: N * K critic rows); with `others_only`, j != h (a head's
+        actor is trained to maximise its critic, so the critic values it too well where the
+        actor has not learned the task)."""
         heads = np.asarray(heads, dtype=np.int64).reshape(-1)
         x = self._obs(obs)
         if len(heads) != len(x):
             raise ValueError(f"heads must have one entry per row ({len(x)}), got {len(heads)}")
         if len(heads) and (heads.min() < 0 or heads.max() >= self.num_heads):
             raise ValueError(f"heads must be in [0, {self.num_heads}), got {heads.min()}..{heads.max()}")
-        s, N, K = self.state, len(x), self.num_heads
+        s, K = self.state, self.num_heads
         actions = s.actor(x)  # (N, K, A)
-        q = s.critic(x.repeat_interleave(K, 0), actions.reshape(N * K, -1)).reshape(N, K, K)
-        own = torch.as_tensor(heads, device=q.device)
-        return q[torch.arange(N, device=q.device), :, own].argmax(1).cpu().numpy()
+        chosen = np.empty(len(heads), dtype=np.int64)
+        for h in np.unique(heads):  # each critic only at its own rows: N * K critic rows in all
+            rows = np.flatnonzero(heads == h)
+            q = s.critic.head_forward(x[rows].repeat_interleave(K, 0), actions[rows].reshape(len(rows) * K, -1), int(h))
+            q = q.reshape(len(rows), K)
+            if others_only and K > 1:
+                q[:, int(h)] = -float("inf")
+            chosen[rows] = q.argmax(1).cpu().numpy()
+        return chosen
 
     # ------------------------------------------------------------------ checkpoints
 

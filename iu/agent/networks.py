@@ -255,6 +255,14 @@ class Critic(nn.Module):
             return self._masked_forward(obs, action)
         return self.heads(self.trunk(obs), action)
 
+    def head_forward(self, obs: torch.Tensor, action: torch.Tensor, head: int) -> torch.Tensor:
+        """Q of head `head` alone, (B,), at `action` (B, A): the trunk once, on that head's
+        masked input (what `forward(obs, action)[:, head]` computes, without the other heads)."""
+        z = self.trunk(obs if self.input_masks is None else obs * self.input_masks[head])
+        h = slice(head, head + 1)
+        return _CriticHeads.apply(z, action, self.u[h], self.c[h], self.v[h], self.d[h],
+                                  self.form == "additive")[:, 0]
+
     def _masked_forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """`forward` with per-head input masks: the trunk once per mask, then each group's
         heads through the per-head part on their own trunk."""

@@ -118,14 +118,18 @@ class ComposedPolicy:
     intentions interleave, so a choice is held for `steps` steps, as the segment schedule holds a
     head. Its step count starts at its first call: use a new one for each `Evaluator.run`.
 
+    `others_only`: each critic chooses among the other heads (`Learner.critic_choice`).
     `choose(obs, heads) -> chosen heads` replaces the critic's choice (a baseline: a random
     head, `random_choice`)."""
 
-    def __init__(self, learner, steps: int, choose: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None):
+    def __init__(self, learner, steps: int, choose: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
+                 others_only: bool = False):
         if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
             raise ValueError(f"a composed policy holds each choice for steps >= 1, got {steps!r}")
         self.learner, self.steps, self.t = learner, int(steps), 0
-        self.choose = learner.critic_choice if choose is None else choose
+        if choose is None:
+            choose = lambda obs, heads: learner.critic_choice(obs, heads, others_only=others_only)  # noqa: E731
+        self.choose = choose
         self.chosen: np.ndarray | None = None
         self.counts: np.ndarray | None = None  # (K own heads, K chosen heads): choices made
 

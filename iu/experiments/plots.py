@@ -72,6 +72,7 @@ class RunData:
     success: np.ndarray  # (E, K)
     scale: float | None = None  # the arena scale the run trained in (None: the preset's)
     env: bool = False  # an --env run (not the playroom: no scripted reference)
+    composed: np.ndarray | None = None  # (E, K): composed_test_reward (--eval-compose), NaN where not tested
 
     @property
     def name(self) -> str:
@@ -84,8 +85,8 @@ class RunData:
     def up_to(self, max_step: int) -> "RunData":
         """The evaluations at steps <= max_step only."""
         keep = self.step <= max_step
-        return dataclasses.replace(self, step=self.step[keep], reward=self.reward[keep],
-                                   success=self.success[keep])
+        return dataclasses.replace(self, step=self.step[keep], reward=self.reward[keep], success=self.success[keep],
+                                   composed=None if self.composed is None else self.composed[keep])
 
 
 def read_metrics_rows(run_dir: str | Path) -> list[dict]:
@@ -114,6 +115,14 @@ def load_run_data(run_dir: str | Path) -> RunData:
     except (KeyError, TypeError, ValueError):
         raise ValueError(f"{run_dir / METRICS_NAME}: a row has no test_reward and test_success for "
                          f"the run's {k} tasks") from None
+    composed = None
+    if any("composed_test_reward" in r for r in rows):
+        try:
+            composed = np.array([r.get("composed_test_reward") or [np.nan] * k for r in rows], dtype=float)
+            composed = composed.reshape(len(rows), k)
+        except (TypeError, ValueError):
+            raise ValueError(f"{run_dir / METRICS_NAME}: a row's composed_test_reward is not one value for each "
+                             f"of the run's {k} tasks") from None
     scale = config.get("scale")
     if scale is not None and (isinstance(scale, bool) or not isinstance(scale, (int, float))):
         raise ValueError(f"{run_dir / CONFIG_NAME}: scale must be a number, got {scale!r}")
@@ -131,6 +140,7 @@ def load_run_data(run_dir: str | Path) -> RunData:
         success=success,
         scale=scale,
         env=config.get("env") is not None,
+        composed=composed,
     )
 
 
@@ -386,6 +396,10 @@ def plot_heads(run: RunData, out_dir: Path) -> list[Path]:
             ax.plot(run.step, run.reward[:, i], color=colour, linewidth=2.0 if intentional else 1.2,
                     marker="o" if run.step.size == 1 else None, markersize=3)
             ax.axhline(run.reward[0, i], color="0.5", linestyle=":", linewidth=0.8)
+            if run.composed is not None and np.isfinite(run.composed[:, i]).any():
+                tested = np.isfinite(run.composed[:, i])
+                ax.plot(run.step[tested], run.composed[tested, i], color=colour, linestyle="--", linewidth=1.0,
+                        alpha=0.8, marker="o" if tested.sum() == 1 else None, markersize=3)
             _reward_ylim(ax, unit=True)
         if i + cols >= k:  # the lowest panel of its column carries the step labels
             ax.xaxis.set_tick_params(labelbottom=True)
@@ -401,8 +415,9 @@ def plot_heads(run: RunData, out_dir: Path) -> list[Path]:
                 spine.set_linewidth(1.5)
     fig.supxlabel("environment steps", fontsize=9)
     fig.supylabel("test reward (mean per step)", fontsize=9)
+    composed = "; dashed: played composed by the head's critic" if run.composed is not None else ""
     fig.suptitle(f"{run.experiment}, {run.name}: the {k} heads' test rewards (intentional head in "
-                 f"red; dotted: first evaluation)", fontsize=10)
+                 f"red; dotted: first evaluation{composed})", fontsize=10)
     return _save(fig, out_dir, f"heads-{run.name}")
 
 
