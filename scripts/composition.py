@@ -10,9 +10,9 @@ Loads each run's checkpoint and plays the test episodes of `iu eval` (the same s
 composed by its critic, every STEPS steps the head whose action it values most,
 `argmax_j Q_i(s, mu_j(s))`, acting until the next choice (`iu eval --compose STEPS`); the same
 among the other heads only (j != i: a head's critic values its own actor too well where that
-actor has not learned the task); and, as the baseline that tells the critic's choice from
+actor has not learned the task); and, as the baselines that tell the critic's choice from
 composition alone, a head drawn uniformly every STEPS steps (the segment schedule's choice,
-greedy). Per head and way: the mean per-step test
+greedy), from every head and from the other heads. Per head and way: the mean per-step test
 reward (and the share of episodes that end rewarded). Reads the checkpoints only; writes nothing
 but `--out`.
 """
@@ -42,6 +42,8 @@ def measure(run_dir: Path, steps: list[int], episodes: int, intentional_episodes
         policies[f"critic, others, {c}"] = ComposedPolicy(learner, c, others_only=True)
     for c in steps:
         policies[f"random, {c}"] = ComposedPolicy(learner, c, choose=random_choice(K, seed))
+    for c in steps:
+        policies[f"random, others, {c}"] = ComposedPolicy(learner, c, choose=random_choice(K, seed, others_only=True))
     columns = {}
     for label, policy in policies.items():
         result = evaluator.run(policy, seed=seed)
@@ -54,7 +56,7 @@ def table(run_dir: Path, m: dict, episodes: int, intentional_episodes: int) -> s
     lines = [f"{run_dir} at step {m['step']:,}: mean test reward per step (share of episodes ending rewarded); "
              f"{intentional_episodes} episodes of the intentional head (*), {episodes} of each other. "
              "Columns: the head's own actor; composed by its critic, a choice every N steps; the same among "
-             "the other heads; a random head every N steps.", "",
+             "the other heads; a random head every N steps; a random other head every N steps.", "",
              "| task | " + " | ".join(labels) + " |", "|---|" + "---:|" * len(labels)]
     for i, name in enumerate(m["names"]):
         mark = "*" if i == m["intentional"] else ""

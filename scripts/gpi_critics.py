@@ -10,8 +10,9 @@ actor was trained to maximise that critic, so it sits where the critic errs upwa
 learns, for the task T (default the intentional one), K evaluation critics `Q_T^j(s, a)`: the
 value of T's reward when head j's greedy actor acts after `a` (Barreto et al. 2017's GPI with
 the heads as the policies). They are fitted off-policy on the checkpoint's replay with every
-actor frozen, by the run's own TD update (its gamma, n-step returns, clipped targets, critic
-learning rate, tau), each warm-started from T's critic (`--init task`) or from scratch
+actor frozen, by the run's TD update (its gamma, n-step returns, clipped targets, critic
+learning rate, tau and replay sampling; one critic per head and no L2, whatever the run's
+twin_critics and critic_l2), each warm-started from T's critic (`--init task`) or from scratch
 (`--init fresh`), and masked to T's objects when the run's heads are. Then T's test episodes
 (those of `iu eval`) are played composed: every `hold` steps the head `argmax_j Q_T^j(s, mu_j(s))`
 acts until the next choice, among every head and among the other heads (T's own actor left
@@ -54,7 +55,8 @@ def fit_task_critics(run, replay_state: dict, task: int, updates: int, batch_siz
                 getattr(q, name).copy_(getattr(critic, name)[task:task + 1].expand_as(getattr(q, name)))
     target = copy.deepcopy(q).requires_grad_(False)
     replay = ReplayBuffer(cfg.replay_size, learner.obs_dim, learner.action_dim, K, seed=seed,
-                          n_step=cfg.n_step, gamma=cfg.gamma)
+                          n_step=cfg.n_step, gamma=cfg.gamma, rewarded_fraction=cfg.rewarded_fraction,
+                          rare_share=cfg.rare_share)
     replay.load_state_dict(replay_state)
     if not len(replay):
         raise ValueError("the checkpoint's replay is empty")
@@ -79,10 +81,12 @@ def fit_task_critics(run, replay_state: dict, task: int, updates: int, batch_siz
 
 def gpi_choice(learner, critics, task: int, others_only: bool):
     """`choose(obs, heads)` for ComposedPolicy: per row, `argmax_j Q_T^j(s, mu_j(s))` (j != T
-    with `others_only`)."""
+    with `others_only`); every row must be one of T's episodes."""
     import torch
 
     def choose(obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
+        if (np.asarray(heads) != task).any():
+            raise ValueError(f"the GPI critics value task {task} only; rows of other heads were given")
         x = learner._obs(obs)
         with torch.no_grad():
             values = critics(x, learner.state.actor(x))  # (N, K): head j's value at its own action
@@ -97,6 +101,7 @@ def measure(run_dir: Path, task: str | None, updates: int, batch_size: int, init
             episodes: int, seed: int = 12345, save: Path | None = None) -> dict:
     import torch
 
+    from iu.agent.replay import ReplayBuffer
     from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
     from iu.experiments.evaluate import ComposedPolicy, Evaluator
     from iu.experiments.run import load_run
@@ -111,8 +116,8 @@ def measure(run_dir: Path, task: str | None, updates: int, batch_size: int, init
     if save:
         torch.save(critics.state_dict(), save)
     K = len(run.task_names)
-    sample = run.learner._obs(np.asarray(replay_state["data"][:int(replay_state["size"])][:, :run.learner.obs_dim])[
-        np.random.default_rng(0).integers(int(replay_state["size"]), size=2000)])
+    stored = ReplayBuffer.stored_transitions(replay_state)["obs"]
+    sample = run.learner._obs(stored[np.random.default_rng(0).integers(len(stored), size=2000)])
     with torch.no_grad():
         mean_values = critics(sample, run.learner.state.actor(sample)).mean(0).cpu().numpy()
     evaluator = Evaluator(run.make_env, K, head, 1, episodes, heads=[head])

@@ -33,6 +33,7 @@ case "$variant" in
   default-task-inputs-learned) flags="--agent default --head-inputs task --schedule learned" ;;
   default-task-inputs-segment-preact-0.01) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01" ;;
   default-task-inputs-segment-preact-0.01-rewarded) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --rewarded-fraction 0.5" ;;
+  default-task-inputs-segment-td3) flags="--agent default --head-inputs task --schedule segment --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-td3)           flags="--agent default --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-b256)          flags="--agent default --batch-size 256" ;;
   paper)                 flags="--agent paper" ;;

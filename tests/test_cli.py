@@ -162,13 +162,22 @@ def test_resume_extends_a_run(trained_run, capsys):
     assert main(["train", "--resume", str(trained_run), "--steps", "800", "--threads", "2", "--quiet"]) == 0
 
 
-def test_eval_compose_plays_every_head_composed_and_resume_can_add_it_to_evaluations(trained_run, tmp_path, capsys):
+def test_eval_compose_plays_every_head_composed_and_resume_can_add_it_to_evaluations(trained_run, tmp_path, capsys,
+                                                                                      monkeypatch):
     import shutil
 
+    from iu.agent.learner import Learner
+
+    asked = []
+    real_choice = Learner.critic_choice
+    monkeypatch.setattr(Learner, "critic_choice", lambda self, obs, heads, others_only=False:
+                        asked.append(len(heads)) or real_choice(self, obs, heads, others_only))
     assert main(["eval", str(trained_run), "--episodes", "1", "--intentional-episodes", "1", "--compose", "5",
                  "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["compose"] == 5 and len(out["heads"]) == 6
+    assert asked == [6] * (200 // 5)  # every 5 steps, for the six heads' episodes at once
+    monkeypatch.setattr(Learner, "critic_choice", real_choice)
     assert all(0 <= h["test_reward"] <= 1 for h in out["heads"])
     for bad, message in ((["--compose", "0"], "STEPS >= 1"), (["--scripted", "--compose", "3"], "no heads|has none")):
         assert main(["eval", str(trained_run), *bad]) == 2
@@ -182,6 +191,8 @@ def test_eval_compose_plays_every_head_composed_and_resume_can_add_it_to_evaluat
     choices = np.array(rows[-1]["composed_choices"])  # (own head, chosen head): one episode a head
     assert choices.shape == (6, 6) and choices.sum(1).tolist() == [200 // 5] * 6  # a choice every 5 of 200 steps
     assert json.loads((run / "config.json").read_text())["eval_compose"] == 5
+    assert main(["train", "--resume", str(run), "--steps", str(step + 400), "--quiet"]) == 0  # kept without the flag
+    assert "composed_test_reward" in json.loads((run / "metrics.jsonl").read_text().splitlines()[-1])
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")

@@ -145,3 +145,29 @@ def test_a_random_composition_draws_every_head_and_ignores_the_critics():
         policy(np.zeros((5, 6)), np.zeros(5, dtype=int))
     assert learner.choices == 0
     assert policy.counts[0].sum() == 500 and policy.counts[0].min() > 130 and policy.counts[1:].sum() == 0
+
+
+def test_a_composed_policy_reused_for_another_run_starts_its_episodes_afresh():
+    """Evaluator.run restarts the policy's step count: a reused policy plays as a new one (the
+    tiny env's 20-step episodes are not a multiple of the 3-step hold)."""
+    evaluator = Evaluator(make_env, len(TASKS), intentional=0, episodes=2, intentional_episodes=2)
+    reused = ComposedPolicy(ChoosingLearner(), steps=3)
+    evaluator.run(reused, seed=1)
+    again = evaluator.run(reused, seed=2)
+    fresh_learner = ChoosingLearner()
+    fresh_learner.choices = reused.learner.choices - 7  # the choice count the second run started from
+    fresh = evaluator.run(ComposedPolicy(fresh_learner, steps=3), seed=2)
+    np.testing.assert_array_equal(again.reward, fresh.reward)
+    assert reused.t == 20  # counted from the second run's first step, not on from the first run's 20
+    assert reused.counts.sum() == 2 * 7 * 6  # 7 choices an episode (steps 0, 3, ..., 18), 6 slots, 2 runs
+
+
+def test_others_only_is_the_critics_choice_and_random_others_never_draws_the_rows_head():
+    with pytest.raises(ValueError, match="others_only"):
+        ComposedPolicy(ChoosingLearner(), 2, choose=random_choice(3, seed=0), others_only=True)
+    choose = random_choice(4, seed=0, others_only=True)
+    heads = np.arange(4000) % 4
+    drawn = choose(np.zeros((4000, 6)), heads)
+    assert (drawn != heads).all()
+    counts = np.bincount(drawn[heads == 2], minlength=4)
+    assert counts[2] == 0 and counts[[0, 1, 3]].min() > 280  # uniform over the other three

@@ -342,14 +342,19 @@ def test_composed_rewards_are_read_where_evaluated_and_drawn_in_the_heads_figure
     drawn = []
 
     def lines_drawn(fig, out_dir, stem):
-        drawn.append([len(ax.lines) for ax in fig.axes if ax.get_visible()])
+        drawn.append([[(line.get_linestyle(), list(line.get_xdata())) for line in ax.lines]
+                      for ax in fig.axes if ax.get_visible()])
         plt.close(fig)
         return []
 
     monkeypatch.setattr(plots, "_save", lines_drawn)
     plots.plot_heads(data, tmp_path)
     plots.plot_heads(plots.load_run_data(write_run(tmp_path / "k6-fixed-s1", tasks=6, seed=1)), tmp_path)
-    assert drawn == [[3] * 6, [2] * 6]  # curve, first-evaluation line, and the composed curve where tested
+    composed, plain = drawn
+    for head, lines in enumerate(composed):  # curve, first-evaluation line, and the composed curve where tested
+        assert len(lines) == 3 and lines[2] == ("--", [600, 800]), head
+        assert lines[0] == ("-", [200, 400, 600, 800])
+    assert all(len(lines) == 2 for lines in plain)
     rows[3]["composed_test_reward"] = [0.5]
     (run / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     with pytest.raises(ValueError, match="composed_test_reward"):

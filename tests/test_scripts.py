@@ -265,7 +265,8 @@ def test_composition_plays_each_head_three_ways_on_the_eval_scenes(tmp_path: Pat
                             agent=AgentConfig(warmup=100, replay_size=1000)), progress=False)
     script = runpy.run_path(str(SCRIPTS / "composition.py"))
     m = script["measure"](run, [3], episodes=1, intentional_episodes=2, seed=9)
-    assert list(m["columns"]) == ["own actor", "critic, 3", "critic, others, 3", "random, 3"] and m["step"] == 200
+    assert list(m["columns"]) == ["own actor", "critic, 3", "critic, others, 3", "random, 3", "random, others, 3"]
+    assert m["step"] == 200
     loaded = run_module.load_run(run)
     plain = Evaluator(loaded.make_env, 7, loaded.intentional_index, 1, 2).run(loaded.learner.act, seed=9)
     np.testing.assert_array_equal(m["columns"]["own actor"][0], plain.reward)
@@ -273,14 +274,26 @@ def test_composition_plays_each_head_three_ways_on_the_eval_scenes(tmp_path: Pat
         assert ((0 <= reward) & (reward <= 1)).all() and ((0 <= success) & (success <= 1)).all()
     real_load = run_module.load_run
 
-    def load_own_choice(path):
+    asked = []
+
+    def load_own_choice(path):  # a critic that picks the row's own head, or the next one among the others
         loaded = real_load(path)
-        loaded.learner.critic_choice = lambda obs, heads, others_only=False: np.asarray(heads)
+
+        def choice(obs, heads, others_only=False):
+            asked.append(others_only)
+            return (np.asarray(heads) + others_only) % 7
+
+        loaded.learner.critic_choice = choice
         return loaded
 
     monkeypatch.setattr(run_module, "load_run", load_own_choice)
     own = script["measure"](run, [3], episodes=1, intentional_episodes=2, seed=9)
     np.testing.assert_array_equal(own["columns"]["critic, 3"][0], own["columns"]["own actor"][0])
+    assert set(asked) == {False, True}
+    loaded = real_load(run)
+    next_head = Evaluator(loaded.make_env, 7, loaded.intentional_index, 1, 2).run(
+        lambda obs, heads: loaded.learner.act(obs, (np.asarray(heads) + 1) % 7), seed=9)
+    np.testing.assert_array_equal(own["columns"]["critic, others, 3"][0], next_head.reward)
     monkeypatch.setattr(run_module, "load_run", real_load)
     out = tmp_path / "composition.md"
     assert script["main"]([str(run), "--steps", "4", "--episodes", "1", "--intentional-episodes", "1",
@@ -293,12 +306,14 @@ def test_composition_plays_each_head_three_ways_on_the_eval_scenes(tmp_path: Pat
 
 
 def test_gpi_critics_start_as_the_tasks_critic_and_fit_the_tasks_value_under_each_head(tmp_path: Path, capsys) -> None:
-    """Warm-started, every evaluation critic is the task's critic; fitted, they differ by head
-    and lower their TD loss; "the other heads" never chooses the task's own head; a run without
-    a replay and bad --holds are clear errors."""
+    """Warm-started, every evaluation critic is the task's critic; fitted from scratch on a
+    replay where only the task's reward is 1, every critic's value rises toward that reward's
+    return and stays at 0 where it is 0; "the other heads" never chooses the task's own head
+    and rows of another head are refused; a run without a replay and bad --holds are clear errors."""
     import torch
 
     from iu.agent import AgentConfig
+    from iu.agent.replay import ReplayBuffer
     from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
     from iu.experiments.run import load_run
     from iu.experiments.train import TrainConfig, train
@@ -309,19 +324,26 @@ def test_gpi_critics_start_as_the_tasks_critic_and_fit_the_tasks_value_under_eac
     script = runpy.run_path(str(SCRIPTS / "gpi_critics.py"))
     run, state = load_run(run_dir), load_checkpoint(run_dir / CHECKPOINT_NAME)["replay"]
     task = run.intentional_index
-    obs = run.learner._obs(np.asarray(state["data"][:50, :run.learner.obs_dim]))
+    stored = ReplayBuffer.stored_transitions(state)["obs"]
+    obs = run.learner._obs(stored[:50])
     action = torch.rand(50, 2) * 2 - 1
     start, _ = script["fit_task_critics"](run, state, task, 0, 32, "task")
     with torch.no_grad():
         own = run.learner.state.critic(obs, action)[:, task]
         np.testing.assert_allclose(start(obs, action).numpy(), own[:, None].expand(-1, 7).numpy(), rtol=1e-5, atol=1e-5)
-    _, first = script["fit_task_critics"](run, state, task, 1, 256, "fresh")
-    fitted, last = script["fit_task_critics"](run, state, task, 300, 256, "fresh")
-    assert last < first
-    with torch.no_grad():
-        assert fitted(obs, run.learner.state.actor(obs)).std(1).mean() > 0  # one value per head's policy
+    obs_dim, action_dim = run.learner.obs_dim, run.learner.action_dim
+    for reward, low, high in ((1.0, 5.0, 100.0), (0.0, -0.5, 0.5)):
+        rewarded = dict(state, data=torch.as_tensor(np.asarray(state["data"])).clone())
+        rewarded["data"][:, obs_dim + action_dim:obs_dim + action_dim + 7] = 0.0
+        rewarded["data"][:, obs_dim + action_dim + task] = reward  # only the task's column
+        fitted, _ = script["fit_task_critics"](run, rewarded, task, 200, 64, "fresh")
+        with torch.no_grad():
+            values = fitted(obs, run.learner.state.actor(obs))
+        assert low < values.min() and values.max() < high, (reward, values.min(), values.max())
     choose = script["gpi_choice"](run.learner, fitted, task, others_only=True)
-    assert task not in choose(np.asarray(state["data"][:200, :run.learner.obs_dim]), np.full(200, task))
+    assert task not in choose(stored[:200], np.full(200, task))
+    with pytest.raises(ValueError, match="value task"):
+        choose(stored[:2], np.array([task, 0]))
     out = tmp_path / "gpi.md"
     assert script["main"]([str(run_dir), "--updates", "3", "--holds", "2", "--episodes", "1", "--out", str(out)]) == 0
     printed = capsys.readouterr().out

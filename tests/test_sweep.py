@@ -304,16 +304,17 @@ def test_cli_arguments(tmp_path: Path) -> None:
     p, sub = parser()
     args = p.parse_args(["sweep", "--experiment", "fig5-left", "--seeds", "4", "--tasks", "1,43",
                          "--schedule", "fixed,adaptive", "--steps", "1000", "--eval-every", "400",
-                         "--eval-episodes", "3", "--workers", "5", "--ray", "--out", str(tmp_path),
+                         "--eval-episodes", "3", "--eval-compose", "10", "--workers", "5", "--ray", "--out", str(tmp_path),
                          "--warmup", "10", "--batch-size", "8"])
     config = sweep_module.config_from_args(args)
     assert (config.experiment, config.seeds, config.tasks, config.schedules) == ("fig5-left", 4, [1, 43], ["fixed", "adaptive"])
     assert (config.steps, config.eval_every, config.eval_episodes, config.workers) == (1000, 400, 3, 5)
+    assert config.eval_compose == 10
     assert config.ray == "local" and config.out == str(tmp_path)
     assert config.agent.warmup == 10 and config.agent.batch_size == 8
     config = sweep_module.config_from_args(p.parse_args(["sweep", "--full", "--ray", "auto"]))
     assert config.steps == 1_000_000 and config.ray == "auto" and config.agent is None
-    assert config.tasks is None and config.schedules == ["fixed"] and config.seeds == 3
+    assert config.tasks is None and config.schedules == ["fixed"] and config.seeds == 3 and config.eval_compose == 0
     for argv, message in [
         (["--tasks", "1,x"], "--tasks: expected task counts"),
         (["--tasks", "7"], "compares"),

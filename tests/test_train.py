@@ -321,3 +321,18 @@ def test_observe_hides_a_block_from_training_and_from_a_reloaded_run(tmp_path):
     with pytest.raises(ValueError, match="observed must list distinct objects"):
         train(tiny(tmp_path / "bad", observe="red,green"), progress=False)
     assert not (tmp_path / "bad").exists()
+
+
+def test_composed_evaluations_sum_every_episodes_choices_and_a_single_head_run_has_none(tmp_path):
+    """Each evaluation of --eval-compose plays its own episodes from their first step (each
+    row's choices add up to one episode's), on the same scenes as the plain one; one head has
+    nothing to compose."""
+    run = train(tiny(tmp_path / "run", steps=800, eval_every=400, eval_compose=7), progress=False)
+    rows = [json.loads(l) for l in (run / "metrics.jsonl").read_text().splitlines()]
+    per_episode = -(-200 // 7)  # choices at steps 0, 7, ..., 196
+    for row in rows:
+        choices = np.array(row["composed_choices"])
+        assert choices.sum(1).tolist() == [per_episode * e for e in row["test_episodes"]]
+        assert len(row["composed_test_reward"]) == 6
+    single = train(tiny(tmp_path / "one", tasks=1, steps=400, eval_compose=7), progress=False)
+    assert all("composed_test_reward" not in json.loads(l) for l in (single / "metrics.jsonl").read_text().splitlines())

@@ -469,7 +469,7 @@ class Learner:
         `argmax_j Q_h(s, mu_j(s))` with h = heads[n] (every head's action at every row, each
         scored by the row's own critic: N * K critic rows); with `others_only`, j != h (a head's
         actor is trained to maximise its critic, so the critic values it too well where the
-        actor has not learned the task)."""
+        actor has not learned the task; with one head, that head)."""
         heads = np.asarray(heads, dtype=np.int64).reshape(-1)
         x = self._obs(obs)
         if len(heads) != len(x):

@@ -71,7 +71,10 @@ class Evaluator:
     def run(self, act: Callable[[np.ndarray, np.ndarray], np.ndarray], seed: int) -> EvalResult:
         """Run one greedy episode in every slot; `act(obs[N], heads[N]) -> actions[N]`. An episode
         that terminates before the time limit scores 0 for its remaining steps; success is a
-        rewarded last step of the head's own task."""
+        rewarded last step of the head's own task. An `act` that keeps state across steps (a
+        `ComposedPolicy`) is `start_episode()`d first."""
+        if isinstance(act, ComposedPolicy):
+            act.start_episode()
         seeds = np.random.SeedSequence(seed).generate_state(len(self.envs))
         obs = np.stack([env.reset(seed=int(s))[0] for env, s in zip(self.envs, seeds)])
         total = np.zeros(len(self.envs))
@@ -116,7 +119,8 @@ class ComposedPolicy:
     the next choice. A head's own actor never needs to have learned its task: only its critic
     does, to rank the other heads' actions. Switching at every step (`steps` 1) lets the heads'
     intentions interleave, so a choice is held for `steps` steps, as the segment schedule holds a
-    head. Its step count starts at its first call: use a new one for each `Evaluator.run`.
+    head. `start_episode()` restarts the step count (`Evaluator.run` calls it); `counts` adds up
+    the choices over every episode played.
 
     `others_only`: each critic chooses among the other heads (`Learner.critic_choice`).
     `choose(obs, heads) -> chosen heads` replaces the critic's choice (a baseline: a random
@@ -127,11 +131,17 @@ class ComposedPolicy:
         if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
             raise ValueError(f"a composed policy holds each choice for steps >= 1, got {steps!r}")
         self.learner, self.steps, self.t = learner, int(steps), 0
+        if choose is not None and others_only:
+            raise ValueError("others_only goes with the critic's choice; a given choose makes its own")
         if choose is None:
             choose = lambda obs, heads: learner.critic_choice(obs, heads, others_only=others_only)  # noqa: E731
         self.choose = choose
         self.chosen: np.ndarray | None = None
         self.counts: np.ndarray | None = None  # (K own heads, K chosen heads): choices made
+
+    def start_episode(self) -> None:
+        """The next call makes a fresh choice: an episode starts."""
+        self.t = 0
 
     def __call__(self, obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
         if self.t % self.steps == 0:
@@ -143,8 +153,17 @@ class ComposedPolicy:
         return self.learner.act(obs, self.chosen)
 
 
-def random_choice(num_heads: int, seed: int) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
+def random_choice(num_heads: int, seed: int, others_only: bool = False) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:
     """A `choose` for `ComposedPolicy` that ignores the critics: a head drawn uniformly for each
-    row (the segment schedule's choice, without its exploration noise)."""
+    row (the segment schedule's choice, without its exploration noise); with `others_only`, from
+    the other heads than the row's own (the baseline of `critic_choice(..., others_only=True)`)."""
     rng = np.random.default_rng(seed)
-    return lambda obs, heads: rng.integers(num_heads, size=len(heads))
+    if not others_only or num_heads == 1:
+        return lambda obs, heads: rng.integers(num_heads, size=len(heads))
+
+    def choose(obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
+        heads = np.asarray(heads)
+        drawn = rng.integers(num_heads - 1, size=len(heads))
+        return drawn + (drawn >= heads)  # uniform over the heads != the row's own
+
+    return choose

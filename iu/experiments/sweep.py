@@ -94,7 +94,8 @@ class SweepConfig:
     """Greedy test episodes of the intentional head at each evaluation."""
     eval_compose: int = 0
     """At each evaluation, also test every head composed from all heads by its critic, a choice
-    every this many steps (`TrainConfig.eval_compose`; 0: not tested)."""
+    every this many steps (`TrainConfig.eval_compose`; 0: not tested). How runs are tested, not
+    what they learn: the sweep's value replaces a run's own when the sweep continues it."""
     save_replay: bool = True
     """Keep the replay buffer in checkpoints (an exact resume; large for long runs)."""
     workers: int | None = None
@@ -278,8 +279,10 @@ def plan(config: SweepConfig) -> list["TrainConfig"]:
                 for count, subset in zip(config.tasks, config.heads):
                     runs.append(dataclasses.replace(
                         config._env_run(subset), seed=seed, out=str(Path(config.out) / run_name(count, schedule, seed)),
-                        eval_episodes=config.eval_episodes, eval_episodes_intentional=config.eval_episodes_intentional,
-                        eval_compose=config.eval_compose, schedule=schedule, save_replay=config.save_replay, threads=threads, agent=agent).resolved())
+                        eval_episodes=config.eval_episodes,
+                        eval_episodes_intentional=config.eval_episodes_intentional,
+                        eval_compose=config.eval_compose, schedule=schedule, save_replay=config.save_replay,
+                        threads=threads, agent=agent).resolved())
                 continue
             for count in config.tasks:
                 runs.append(TrainConfig(

@@ -67,7 +67,7 @@ class TrainConfig:
     eval_compose: int = 0
     """At each evaluation, also test every head composed from all heads: every this many steps,
     its critic picks the head whose action it values most and that head's actor acts (metrics'
-    composed_test_reward; 0: not tested)."""
+    composed_test_reward; 0: not tested; a run of one head has nothing to compose and is not)."""
     schedule: str = "fixed"
     """Behaviour schedule: fixed, random-episode, switch-on-success, uniform, segment, adaptive,
     learned."""
@@ -412,7 +412,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         test_seed = _eval_seed(config.seed, evaluations)
         result = evaluator.run(learner.act, seed=test_seed)
         composed = {}
-        if config.eval_compose:  # the same test scenes, played by the composed policy
+        if config.eval_compose and num_heads > 1:  # the same test scenes, played composed (one head: as it is)
             policy = ComposedPolicy(learner, config.eval_compose)
             composed = {f"composed_{k}": v for k, v in evaluator.run(policy, seed=test_seed).as_dict().items()}
             composed["composed_choices"] = policy.counts.tolist()
