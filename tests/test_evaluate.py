@@ -119,14 +119,17 @@ def test_critic_choice_is_each_rows_own_critics_argmax_over_every_heads_action(m
     masks = np.array([[1, 1, 0, 0, 1, 1], [1, 1, 1, 1, 0, 0], [0, 0, 1, 1, 1, 1], [1, 1, 1, 1, 1, 1]], dtype=np.float32)
     config = AgentConfig(actor_hidden=16, critic_hidden=24, head_inputs="task" if masked else "all")
     learner = make_learner(config, obs_dim, action_dim, K, seed=2, input_masks=masks if masked else None)
-    obs = np.random.default_rng(0).normal(size=(40, obs_dim)).astype(np.float32) * 3
+    rng = np.random.default_rng(0)
+    for seen in rng.normal(2.0, 4.0, size=(500, obs_dim)).astype(np.float32):
+        learner.observe(seen)  # normalisation statistics far from the identity
+    obs = rng.normal(size=(40, obs_dim)).astype(np.float32) * 3
     heads = np.arange(40) % K
     chosen = learner.critic_choice(obs, heads)
     others = learner.critic_choice(obs, heads, others_only=True)
     s = learner.state
-    with torch.no_grad():  # the reference: one row, one candidate action at a time
+    with torch.no_grad():  # the reference: one row, one candidate action at a time, on the normalised obs
         for n in range(len(obs)):
-            x = torch.from_numpy(obs[n:n + 1])
+            x = torch.from_numpy(learner.obs_norm(obs[n:n + 1]))
             q = [s.critic(x, s.actor(x)[:, j])[0, heads[n]].item() for j in range(K)]
             assert chosen[n] == int(np.argmax(q))
             q[heads[n]] = -np.inf
