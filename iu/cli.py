@@ -57,8 +57,14 @@ def _cmd_train(args: argparse.Namespace, agent_fields, train_fields) -> int:
     return 0
 
 
+def _check_compose(args: argparse.Namespace) -> None:
+    """`--compose STEPS` (of eval and video) checked before a run is loaded."""
+    if args.compose is not None and args.compose < 1:
+        raise ValueError(f"--compose holds each choice for STEPS >= 1 steps, got {args.compose}")
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
-    from iu.experiments.evaluate import ComposedPolicy, Evaluator
+    from iu.experiments.evaluate import Evaluator, head_policy
     from iu.experiments.run import load_run
 
     import torch
@@ -71,13 +77,11 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         raise ValueError("give a run folder (iu eval DIR), or --scripted --experiment NAME")
     if args.experiment or args.task:
         raise ValueError("--experiment and --task go with --scripted; a run folder's heads are its own")
-    if args.compose is not None and args.compose < 1:
-        raise ValueError(f"--compose holds each choice for STEPS >= 1 steps, got {args.compose}")
+    _check_compose(args)
     run = load_run(args.run)
     evaluator = Evaluator(run.make_env, len(run.task_names), run.intentional_index,
                           args.episodes, args.intentional_episodes, threads=torch.get_num_threads())
-    policy = run.learner.act if args.compose is None else ComposedPolicy(run.learner, args.compose)
-    result = evaluator.run(policy, seed=args.seed)
+    result = evaluator.run(head_policy(run.learner, args.compose), seed=args.seed)
     if args.json:
         rows = [
             {"task": name, "test_reward": float(r), "success": float(s), "episodes": int(n),
@@ -132,8 +136,7 @@ def _cmd_video(args: argparse.Namespace) -> int:
     for flag in ("task", "out"):
         if getattr(args, flag) is not None and not getattr(args, flag).strip():
             raise ValueError(f"--{flag} must not be empty")
-    if args.compose is not None and args.compose < 1:
-        raise ValueError(f"--compose holds each choice for STEPS >= 1 steps, got {args.compose}")
+    _check_compose(args)
     run = load_run(args.run)
     if args.task is None:
         task = run.task_names[run.intentional_index]

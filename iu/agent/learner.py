@@ -396,6 +396,15 @@ class Learner:
         if not 0 <= h < self.num_heads:
             raise ValueError(f"head {h} out of range [0, {self.num_heads})")
 
+    def _row_heads(self, heads, rows: int) -> np.ndarray:
+        """`heads` as one head index per row, checked: a ValueError names what is wrong."""
+        idx = np.asarray(heads).reshape(-1)
+        if len(idx) != rows:
+            raise ValueError(f"heads must have one entry per row ({rows}), got {len(idx)}")
+        if len(idx) and (idx.min() < 0 or idx.max() >= self.num_heads):
+            raise ValueError(f"heads must be in [0, {self.num_heads}), got {idx.min()}..{idx.max()}")
+        return idx
+
     def act(self, obs: np.ndarray, heads: np.ndarray | int) -> np.ndarray:
         """Greedy actions, (N, action_dim): row n from head `heads[n]` (or `heads` for all)."""
         if np.ndim(heads) == 0 and self.device.type == "cpu" and np.shape(obs)[:1] == (1,):
@@ -414,11 +423,7 @@ class Learner:
             h3 = torch.tanh(torch.nn.functional.linear(h2, actor.w3[h], actor.b3[h]))
             a = torch.tanh(torch.nn.functional.linear(h3, actor.w4[h], actor.b4[h]))
         else:
-            idx = np.asarray(heads).reshape(-1)
-            if len(idx) != len(x):
-                raise ValueError(f"heads must have one entry per row ({len(x)}), got {len(idx)}")
-            if len(idx) and (idx.min() < 0 or idx.max() >= self.num_heads):
-                raise ValueError(f"heads must be in [0, {self.num_heads}), got {idx.min()}..{idx.max()}")
+            idx = self._row_heads(heads, len(x))
             if len(idx) and (idx == idx[0]).all():
                 return self.act(obs, int(idx[0]))
             # Gathering the rows' head weights reads less memory than computing all K heads.
@@ -470,12 +475,8 @@ class Learner:
         scored by the row's own critic: N * K critic rows); with `others_only`, j != h (a head's
         actor is trained to maximise its critic, so the critic values it too well where the
         actor has not learned the task; with one head, that head)."""
-        heads = np.asarray(heads, dtype=np.int64).reshape(-1)
         x = self._obs(obs)
-        if len(heads) != len(x):
-            raise ValueError(f"heads must have one entry per row ({len(x)}), got {len(heads)}")
-        if len(heads) and (heads.min() < 0 or heads.max() >= self.num_heads):
-            raise ValueError(f"heads must be in [0, {self.num_heads}), got {heads.min()}..{heads.max()}")
+        heads = self._row_heads(heads, len(x)).astype(np.int64)
         s, K = self.state, self.num_heads
         actions = s.actor(x)  # (N, K, A)
         chosen = np.empty(len(heads), dtype=np.int64)

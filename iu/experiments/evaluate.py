@@ -137,7 +137,7 @@ class ComposedPolicy:
             choose = lambda obs, heads: learner.critic_choice(obs, heads, others_only=others_only)  # noqa: E731
         self.choose = choose
         self.chosen: np.ndarray | None = None
-        self.counts: np.ndarray | None = None  # (K own heads, K chosen heads): choices made
+        self.counts = np.zeros((learner.num_heads,) * 2, dtype=np.int64)  # (own head, chosen head): choices made
 
     def start_episode(self) -> None:
         """The next call makes a fresh choice: an episode starts."""
@@ -146,11 +146,15 @@ class ComposedPolicy:
     def __call__(self, obs: np.ndarray, heads: np.ndarray) -> np.ndarray:
         if self.t % self.steps == 0:
             self.chosen = np.asarray(self.choose(obs, heads))
-            if self.counts is None:
-                self.counts = np.zeros((self.learner.num_heads,) * 2, dtype=np.int64)
             np.add.at(self.counts, (np.asarray(heads), self.chosen), 1)
         self.t += 1
         return self.learner.act(obs, self.chosen)
+
+
+def head_policy(learner, compose: int | None):
+    """`act(obs, heads)` for `Evaluator.run`: the heads' own greedy actors, or with `compose` a
+    new `ComposedPolicy` holding each choice for `compose` steps."""
+    return learner.act if compose is None else ComposedPolicy(learner, compose)
 
 
 def random_choice(num_heads: int, seed: int, others_only: bool = False) -> Callable[[np.ndarray, np.ndarray], np.ndarray]:

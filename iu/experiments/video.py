@@ -6,24 +6,18 @@ from pathlib import Path
 
 import numpy as np
 
-from iu.experiments.evaluate import ComposedPolicy
+from iu.experiments.evaluate import head_policy
 from iu.experiments.run import LoadedRun
 
 # Colours of the trajectories, matched to the blocks' names.
 _LINE_COLOURS = {"fist": "black", "pad": "orange"}
 
 
-def _policy(run: LoadedRun, compose: int | None):
-    """`act(obs, heads)`: the heads' own actors, or with `compose` the heads composed by their
-    critics, a choice every `compose` steps (`ComposedPolicy`)."""
-    return run.learner.act if compose is None else ComposedPolicy(run.learner, compose)
-
-
 def rollout(run: LoadedRun, head: int, seed: int, camera: str = "top", render: bool = True,
             compose: int | None = None):
     """One greedy episode of `head` (with `compose`, played composed): its frames, the xy
     trajectory of every object, its rewards, the environment and the acting head at each step."""
-    act = _policy(run, compose)
+    act = head_policy(run.learner, compose)
     env = run.make_env()
     env.render_mode = "rgb_array"
     obs, _ = env.reset(seed=seed)
@@ -49,7 +43,7 @@ def env_rollout(run: LoadedRun, head: int, seed: int, compose: int | None = None
     environment, rendered as rgb_array: its frames and the env's frame rate."""
     from iu.experiments.train import make_env_factory
 
-    act = _policy(run, compose)
+    act = head_policy(run.learner, compose)
     env = make_env_factory(run.config, render_mode="rgb_array")()
     obs, _ = env.reset(seed=seed)
     frames = [env.render()]
