@@ -11,6 +11,8 @@ comparable):
   the same with `precision="bfloat16"` (the actor's layer-3 products on bf16 copies), against
   the same float32 limit; each row says whether its precision is the one that the default
   (`precision="auto"`) resolves to on this machine for that K;
+- the learner with per-head input masks (`--head-inputs task`, fig5-left's 7 and 43 tasks)
+  against the same autograd learner without masks;
 - end-to-end training steps/s at K = 1 against Stable-Baselines3's DDPG (optional extra `bench`);
 - evaluating 43 heads x 10 episodes batched against 430 sequential episodes;
 - the environment step against the raw MuJoCo physics it contains;
@@ -74,6 +76,14 @@ def run(quick: bool, skip: set[str], device: str) -> dict:
                       f"updates/s  ({against}, float32 limit {limit:7.1f}, "
                       f"{100 * row['fraction_of_limit']:4.1f}% of it){'  [the default here]' if row['default'] else ''}",
                       flush=True)
+    if "masked" not in skip:
+        from bench import masked_speed
+
+        results["masked"] = [masked_speed.measure("fig5-left", k, 64, 2 * seconds) for k in (7, 43)]
+        for r in results["masked"]:
+            print(f"learner with task masks, fig5-left K={r['K']} ({r['masks']} masks): "
+                  f"{r['masked_updates_per_s']:.1f} updates/s, {r['ratio']:.2f}x the unmasked autograd learner's",
+                  flush=True)
     if "sb3" not in skip:
         try:
             results["train_vs_sb3"] = train_vs_sb3.measure(1000 if quick else 3000, 1 if quick else 3)
@@ -108,7 +118,7 @@ def main() -> None:
     parser.add_argument("--quick", action="store_true", help="shorter measurements (noisier)")
     parser.add_argument("--out", default=str(Path(__file__).with_name("results.json")),
                         help="where to write the JSON results (default bench/results.json)")
-    parser.add_argument("--skip", default="", help="comma-separated parts to skip: sb3, eval, env, threads")
+    parser.add_argument("--skip", default="", help="comma-separated parts to skip: masked, sb3, eval, env, threads")
     parser.add_argument("--threads", type=int, default=2, help="torch threads (default 2)")
     parser.add_argument("--device", default="cpu", help="device of the learner benchmark (cpu or cuda)")
     args = parser.parse_args()

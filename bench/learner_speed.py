@@ -77,6 +77,19 @@ def _rate(fn, seconds: float) -> float:
             return n / el
 
 
+def alternating_rates(fns: dict[str, Callable[[], object]], seconds: float, rounds: int) -> dict[str, float]:
+    """Calls per second of each function, the median over `rounds` alternating rounds that
+    spend about `seconds` on each in all (after a warm-up: allocations, first-call dispatch)."""
+    for fn in fns.values():
+        for _ in range(3):
+            fn()
+    rates: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            rates[k].append(_rate(fn, seconds / rounds))
+    return {k: statistics.median(r) for k, r in rates.items()}
+
+
 def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None = None, obs_dim: int = 8,
             action_dim: int = 2, config: AgentConfig | None = None, reference: bool = True,
             unfused: bool = True, float32: bool = False, limit: bool = False, rounds: int = 5,
@@ -112,18 +125,11 @@ def measure(K: int, batch: int = 64, seconds: float = 2.0, *, device: str | None
                              cfg.critic_form)
     if limit:
         fns["limit_updates_per_s"] = square_matmul(flops, cfg.device)
-    for fn in fns.values():  # warm-up: allocations, first-call dispatch
-        for _ in range(3):
-            fn()
-    rates: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(rounds):
-        for k, fn in fns.items():
-            rates[k].append(_rate(fn, seconds / rounds))
+    rates = alternating_rates(fns, seconds, rounds)
     out: dict = {"K": K, "batch": batch, "device": cfg.device, "precision": learner.precision,
                  "default": learner.precision == resolve_precision("auto", K, cfg.device),
                  "threads": torch.get_num_threads()}
-    for k, r in rates.items():
-        out[k] = statistics.median(r)
+    out.update(rates)
     if not reference:
         out["reference_updates_per_s"] = float("nan")
     out.setdefault("unfused_updates_per_s", float("nan"))

@@ -66,7 +66,7 @@ def probe(run_dir: Path, schedules: list[str], episodes: int, seed: int = 30_000
             for _ in range(env.episode_steps):
                 action = run.learner.act(obs[None], head)[0]
                 obs, _, terminated, truncated, info = env.step(action if greedy else noise(action))
-                head = schedule.step(info["rewards"])
+                head = schedule.step(info["rewards"], obs, run.learner)
                 rewards.append(info["rewards"] > 0)
                 episode_of.append(episode)
                 fist = scene.positions()["fist"]

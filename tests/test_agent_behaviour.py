@@ -224,8 +224,9 @@ def test_learned_schedule_resumes_mid_episode_and_checks_its_options():
 
 def test_schedules_by_name_and_state_round_trip():
     assert set(SCHEDULES) == {"fixed", "random-episode", "switch-on-success", "uniform", "segment", "adaptive",
-                              "learned"}
-    with pytest.raises(ValueError, match="fixed.*random-episode.*switch-on-success.*uniform.*segment.*adaptive.*learned"):
+                              "learned", "composed"}
+    with pytest.raises(ValueError, match="fixed.*random-episode.*switch-on-success.*uniform.*segment.*adaptive.*learned"
+                                         ".*composed"):
         make_schedule("greedy", 3, 0)
     with pytest.raises(ValueError):
         make_schedule("fixed", 3, 3)
@@ -236,3 +237,55 @@ def test_schedules_by_name_and_state_round_trip():
     b = make_schedule("uniform", 5, 0, rng=2)
     b.load_state_dict(a.state_dict())
     assert _episode(a, np.zeros((10, 5)))[1:] == _episode(b, np.zeros((10, 5)))[1:]
+
+
+class _ChoosingLearner:
+    """critic_choice picks head `int(obs[0])` and records what it was asked."""
+
+    def __init__(self):
+        self.asked = []
+
+    def critic_choice(self, obs, heads, others_only=False):
+        self.asked.append((np.array(obs), np.array(heads), others_only))
+        return np.array([int(obs[0, 0])])
+
+
+def test_composed_schedule_follows_the_intentional_critics_choice_in_its_episodes():
+    learner = _ChoosingLearner()
+    s = make_schedule("composed", 5, 4, rng=0, steps=6, hold=3, composed_prob=1.0)
+    obs = [np.full(2, float(t % 5)) for t in range(13)]  # the critic's choice at step t: t % 5
+    heads = [s.start_episode(obs[0], learner)] + [s.step(np.zeros(5), obs[t], learner) for t in range(1, 13)]
+    # Chosen at the start and after every third step, held in between.
+    assert heads == [0, 0, 0, 3, 3, 3, 1, 1, 1, 4, 4, 4, 2]
+    assert all(h.tolist() == [4] and not others for _, h, others in learner.asked)  # the intentional critic
+    with pytest.raises(ValueError, match="needs obs and learner"):
+        s.start_episode(None, None)
+
+
+def test_composed_schedule_mixes_composed_and_segment_episodes_and_resumes():
+    learner = _ChoosingLearner()
+    s = make_schedule("composed", 4, 0, rng=1, steps=5, hold=2, composed_prob=0.3)
+    kinds = []
+    for _ in range(400):
+        heads = [s.start_episode(np.zeros(2), learner)] + [s.step(np.zeros(4), np.zeros(2), learner)
+                                                         for _ in range(19)]
+        kinds.append(s.composed)
+        if s.composed:
+            assert set(heads) == {0}  # the fake critic always picks head 0
+        else:  # the segment schedule: a head drawn every 5 steps
+            assert all(len(set(heads[i:i + 5])) == 1 for i in range(0, 20, 5))
+    assert abs(np.mean(kinds) - 0.3) < 0.07
+    assert len(learner.asked) == 10 * sum(kinds)  # only composed episodes ask the critic, once per hold
+    # Mid-episode state travels: the episode's kind, the count and the generator.
+    a = make_schedule("composed", 4, 0, rng=2, steps=5, hold=2, composed_prob=0.5)
+    for _ in range(3):
+        a.start_episode(np.ones(2), learner)
+        [a.step(np.zeros(4), np.ones(2), learner) for _ in range(7)]
+    b = make_schedule("composed", 4, 0, rng=3, steps=5, hold=2, composed_prob=0.5)
+    b.load_state_dict(a.state_dict())
+    assert (b.composed, b.count, b.head) == (a.composed, a.count, a.head)
+    rest = [np.full(2, float(t % 4)) for t in range(30)]
+    assert [a.step(np.zeros(4), o, learner) for o in rest] == [b.step(np.zeros(4), o, learner) for o in rest]
+    for bad in (dict(hold=0), dict(hold=1.5), dict(composed_prob=1.5), dict(steps=0)):
+        with pytest.raises(ValueError, match="needs"):
+            make_schedule("composed", 4, 0, **bad)

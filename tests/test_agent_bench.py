@@ -72,3 +72,13 @@ def test_thread_benchmark_records_the_cpu():
     assert set(facts) == {"cpu", "cores", "instructions"} and facts["cores"] >= 1
     assert set(facts["instructions"]) <= {"avx2", "fma", "avx512f", "avx512_bf16", "amx_bf16", "amx_tile"}
     assert "iu's default: 2 threads" in POLICIES
+
+
+def test_masked_speed_smoke():
+    """bench.masked_speed times the learner with the playroom's task masks against the same
+    learner without them (fig5-left's 7 tasks: 7 distinct masks)."""
+    from bench.masked_speed import measure as measure_masked
+
+    r = measure_masked("fig5-left", 7, batch=8, seconds=0.2, rounds=2)
+    assert r["masks"] == 7 and r["masked_updates_per_s"] > 0 and r["unmasked_updates_per_s"] > 0
+    assert r["ratio"] == r["masked_updates_per_s"] / r["unmasked_updates_per_s"]

@@ -336,3 +336,27 @@ def test_composed_evaluations_sum_every_episodes_choices_and_a_single_head_run_h
         assert len(row["composed_test_reward"]) == 6
     single = train(tiny(tmp_path / "one", tasks=1, steps=400, eval_compose=7), progress=False)
     assert all("composed_test_reward" not in json.loads(l) for l in (single / "metrics.jsonl").read_text().splitlines())
+
+
+def test_composed_schedule_asks_the_intentional_critic_at_the_states_reached_and_resumes(tmp_path, monkeypatch):
+    """The training loop hands the composed schedule each observation reached and the learner;
+    a resumed run is the uninterrupted one."""
+    from iu.agent.learner import Learner
+
+    asked = []
+    choice = Learner.critic_choice
+
+    def recording_choice(self, obs, heads, others_only=False):
+        asked.append((obs.copy(), np.array(heads)))
+        return choice(self, obs, heads, others_only)
+
+    monkeypatch.setattr(Learner, "critic_choice", recording_choice)
+    whole = read_metrics(train(tiny(tmp_path / "whole", schedule="composed"), progress=False))
+    config = json.loads((tmp_path / "whole" / "config.json").read_text())
+    assert asked and all(h.tolist() == [config["intentional_index"]] for _, h in asked)
+    # Each composed episode of 200 steps asks at its start and after every 10th step.
+    obs_dim = load_run(tmp_path / "whole").learner.obs_dim
+    assert len(asked) % 21 == 0 and all(o.shape == (1, obs_dim) for o, _ in asked)
+    train(tiny(tmp_path / "split", steps=400, schedule="composed"), progress=False)
+    resumed = read_metrics(train(tiny(tmp_path / "split", steps=800, schedule="composed"), resume=True, progress=False))
+    assert comparable(resumed) == comparable(whole)

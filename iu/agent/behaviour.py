@@ -4,9 +4,10 @@ The behaviour policy is `beta(a|s) = mu_i(s) + Z` (paper section 2) with Z from 
 i the followed head, chosen by a schedule (paper sections 2 and 5). A schedule's interface:
 
     head = schedule.start_episode(obs, learner)  # at reset; obs: the first observation
-    head = schedule.step(rewards)                # after each step; rewards: the K task rewards
+    head = schedule.step(rewards, obs, learner)  # after each step; rewards: the K task rewards,
+                                                 # obs: the observation reached
 
-`step` returns the head to follow at the next step. Each schedule (and each noise process)
+`step` returns the head to follow at the next step (only `composed` reads its obs and learner). Each schedule (and each noise process)
 should get its own `np.random.Generator`, so that their `state_dict`s restore independently.
 """
 
@@ -142,7 +143,7 @@ class Schedule:
     def start_episode(self, obs: np.ndarray | None = None, learner: Any = None) -> int:
         return self.head
 
-    def step(self, rewards: np.ndarray) -> int:
+    def step(self, rewards: np.ndarray, obs: np.ndarray | None = None, learner: Any = None) -> int:
         return self.head
 
     def state_dict(self) -> dict[str, Any]:
@@ -180,7 +181,7 @@ class SwitchOnSuccess(Schedule):
         self.head = self.intentional
         return self.head
 
-    def step(self, rewards: np.ndarray) -> int:
+    def step(self, rewards: np.ndarray, obs=None, learner=None) -> int:
         if self.num_heads > 1 and rewards[self.head] > 0:
             other = int(self.rng.integers(self.num_heads - 1))
             self.head = other + (other >= self.head)  # uniform over heads != current
@@ -209,7 +210,7 @@ class Segment(Schedule):
     def start_episode(self, obs=None, learner=None) -> int:
         return self._choose()
 
-    def step(self, rewards: np.ndarray) -> int:
+    def step(self, rewards: np.ndarray, obs=None, learner=None) -> int:
         self.count += 1
         if self.count == self.steps:
             return self._choose()
@@ -340,7 +341,7 @@ class Learned(Segment):
         self._learn()
         return self._choose()
 
-    def step(self, rewards: np.ndarray) -> int:
+    def step(self, rewards: np.ndarray, obs=None, learner=None) -> int:
         self.rewards.append(float(rewards[self.intentional]))
         return super().step(rewards)
 
@@ -356,8 +357,63 @@ class Learned(Segment):
         self.choices = [(tuple(c), int(h), int(t)) for c, h, t in state["choices"]]
 
 
+class Composed(Segment):
+    """The intentional task played by every head as behaviour, in some episodes (not in the
+    paper; `iu eval --compose`'s policy, followed in training): an episode is composed with
+    probability `composed_prob`; its head is chosen at the start and again every `hold` steps by
+    the intentional head's critic, `argmax_j Q_T(s, mu_j(s))` (`learner.critic_choice`, the
+    intentional head among the candidates), and followed in between. The other episodes are the
+    segment schedule's (a head drawn uniformly every `steps` steps), so that every head's own
+    actor keeps acting. Where the composition reaches the intentional reward, the replay holds
+    it, and the intentional actor's own choices are tried where its critic rates them best.
+    Needs obs and learner at `start_episode` and `step`."""
+
+    name = "composed"
+
+    def __init__(self, num_heads: int, intentional: int, rng=None, steps: int = 40, hold: int = 10,
+                 composed_prob: float = 0.5):
+        super().__init__(num_heads, intentional, rng, steps)
+        if isinstance(hold, bool) or not isinstance(hold, (int, np.integer)) or hold < 1:
+            raise ValueError(f"composed schedule needs hold >= 1, got {hold!r}")
+        if not 0 <= composed_prob <= 1:
+            raise ValueError(f"composed schedule needs composed_prob in [0, 1], got {composed_prob!r}")
+        self.hold, self.composed_prob = int(hold), float(composed_prob)
+        self.composed = False  # whether this episode is composed
+        self._obs, self._learner = None, None
+
+    def _choose(self) -> int:
+        if not self.composed:
+            return super()._choose()
+        if self._obs is None or self._learner is None:
+            raise ValueError("the composed schedule needs obs and learner at start_episode and step")
+        obs = np.asarray(self._obs, dtype=np.float32).reshape(1, -1)
+        self.head = int(self._learner.critic_choice(obs, np.array([self.intentional]))[0])
+        self.count = 0
+        return self.head
+
+    def start_episode(self, obs=None, learner=None) -> int:
+        self.composed = bool(self.rng.random() < self.composed_prob)
+        self._obs, self._learner = obs, learner
+        return self._choose()
+
+    def step(self, rewards: np.ndarray, obs=None, learner=None) -> int:
+        self._obs, self._learner = obs, learner
+        self.count += 1
+        if self.count == (self.hold if self.composed else self.steps):
+            return self._choose()
+        return self.head
+
+    def state_dict(self) -> dict[str, Any]:
+        return {**super().state_dict(), "composed": self.composed}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        super().load_state_dict(state)
+        self.composed = bool(state["composed"])
+
+
 SCHEDULES: dict[str, Callable[..., Schedule]] = {
-    cls.name: cls for cls in (Fixed, RandomEpisode, SwitchOnSuccess, Uniform, Segment, Adaptive, Learned)
+    cls.name: cls for cls in (Fixed, RandomEpisode, SwitchOnSuccess, Uniform, Segment, Adaptive, Learned,
+                               Composed)
 }
 
 
@@ -371,7 +427,7 @@ def make_schedule(name: str, num_heads: int, intentional: int,
                   rng: np.random.Generator | int | None = None, **options) -> Schedule:
     """The schedule called `name` (one of `SCHEDULES`); `options` go to its constructor
     (`adaptive`: temperature, intentional_prob; `segment`: steps; `learned`: steps, memory,
-    temperature, rate)."""
+    temperature, rate; `composed`: steps, hold, composed_prob)."""
     check_schedule_name(name)
     try:
         return SCHEDULES[name](num_heads, intentional, rng, **options)

@@ -42,30 +42,31 @@ def _register_input_masks(module: nn.Module, input_masks: torch.Tensor | None, n
                              f"and 1, got shape {tuple(input_masks.shape)} with values "
                              f"{sorted(set(input_masks.flatten().tolist()))[:5]}")
         groups, group_of = torch.unique(input_masks, dim=0, return_inverse=True)
-        order = torch.sort(group_of, stable=True).indices
-        module.group_sizes = torch.bincount(group_of, minlength=groups.shape[0]).tolist()
     # Not in the module's state_dict: the masks are fixed at construction (everything below is
     # derived from them), and `Learner.state_dict` keeps them to check a checkpoint against.
     module.register_buffer("input_masks", input_masks, persistent=False)
     module.register_buffer("mask_groups", groups, persistent=False)
     module.register_buffer("head_group", group_of, persistent=False)
-    # The heads sorted by group (`group_order`) and back (`head_position`): each group's heads
-    # are then one contiguous slice of the stacked weights, computed by the fast per-head part.
-    module.register_buffer("group_order", None if input_masks is None else order, persistent=False)
-    module.register_buffer("head_position", None if input_masks is None else torch.argsort(order), persistent=False)
+    # The runs of consecutive heads that share a mask (`run_groups`: each run's row of
+    # `mask_groups`, `run_sizes`: its heads): a run's heads are one contiguous slice of the
+    # stacked per-head weights, so the per-head part reads views of them (the backward pass is
+    # one concatenation, no scatter), and the runs' outputs concatenate in head order. The
+    # playroom's task lists put each mask's tasks side by side: as many runs as masks.
+    module.run_groups = module.run_sizes = None
+    if input_masks is not None:
+        run_groups, run_sizes = torch.unique_consecutive(group_of, return_counts=True)
+        module.run_groups, module.run_sizes = run_groups.tolist(), run_sizes.tolist()
+
+
+def _run_split(module: nn.Module, *tensors: torch.Tensor, dim: int = 0) -> list[tuple[torch.Tensor, ...]]:
+    """Each tensor's head axis (`dim`) split into the runs' slices (views): one tuple of slices
+    per run."""
+    return list(zip(*(torch.split(t, module.run_sizes, dim) for t in tensors)))
 
 
 def _per_head_inputs(module: nn.Module, obs: torch.Tensor) -> torch.Tensor:
     """`obs` (B, D) under each distinct mask, (M, B, D)."""
     return obs.unsqueeze(0) * module.mask_groups.unsqueeze(1)
-
-
-def _group_split(module: nn.Module, *tensors: torch.Tensor, dim: int = 0) -> list[tuple[torch.Tensor, ...]]:
-    """Each tensor's head axis (`dim`) put in group order and split into the groups' slices:
-    one tuple of slices per group. (One gather and a split, whose backward passes are one
-    scatter and one concatenation.)"""
-    parts = [torch.split(t.index_select(dim, module.group_order), module.group_sizes, dim) for t in tensors]
-    return list(zip(*parts))
 
 
 def _check_unmasked(module: nn.Module, what: str) -> None:
@@ -112,10 +113,12 @@ class Actor(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Actions of every head, (B, K, A) (a permuted view of a head-major (K, A, B) tensor)."""
         if self.input_masks is not None:
-            h2 = self.torso(_per_head_inputs(self, obs))  # (M, B, H): one torso pass per mask
+            # One torso pass per mask, (M, B, H), unbound (not indexed), so that the backward
+            # pass stacks the M gradients once instead of filling an (M, B, H) tensor per use.
+            h2 = self.torso(_per_head_inputs(self, obs)).unbind(0)
             parts = [_ActorHeads.apply(h2[g], *weights, self.matmul_dtype)
-                     for g, weights in enumerate(_group_split(self, self.w3, self.b3, self.w4, self.b4))]
-            return torch.cat(parts, 0).index_select(0, self.head_position).permute(2, 0, 1)
+                     for g, weights in zip(self.run_groups, _run_split(self, self.w3, self.b3, self.w4, self.b4))]
+            return torch.cat(parts, 0).permute(2, 0, 1)
         actions = _ActorHeads.apply(self.torso(obs), self.w3, self.b3, self.w4, self.b4, self.matmul_dtype)
         return actions.permute(2, 0, 1)
 
@@ -264,16 +267,15 @@ class Critic(nn.Module):
                                   self.form == "additive")[:, 0]
 
     def _masked_forward(self, obs: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
-        """`forward` with per-head input masks: the trunk once per mask, then each group's
-        heads through the per-head part on their own trunk."""
-        z = self.trunk(_per_head_inputs(self, obs))  # (M, B, H)
-        heads = _group_split(self, self.u, self.c, self.v, self.d)
-        actions = [action] * len(heads) if action.dim() == 2 else \
-            [a for a, in _group_split(self, action, dim=1)]
+        """`forward` with per-head input masks: the trunk once per mask, then each run of heads
+        through the per-head part on its mask's trunk."""
+        z = self.trunk(_per_head_inputs(self, obs)).unbind(0)  # M of (B, H); unbound as in the Actor's
+        heads = _run_split(self, self.u, self.c, self.v, self.d)
+        actions = [action] * len(heads) if action.dim() == 2 else [a for a, in _run_split(self, action, dim=1)]
         additive = self.form == "additive"
         parts = [_CriticHeads.apply(z[g], a, u, c, v, d, additive)
-                 for g, (a, (u, c, v, d)) in enumerate(zip(actions, heads))]
-        return torch.cat(parts, 1).index_select(1, self.head_position)
+                 for g, a, (u, c, v, d) in zip(self.run_groups, actions, heads)]
+        return torch.cat(parts, 1)
 
     def _trunk_train(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """`trunk` without autograd: (h1, z), both (B, H). In the pre-activation form z is the

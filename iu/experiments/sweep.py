@@ -52,7 +52,8 @@ if TYPE_CHECKING:  # imported lazily: `iu --help` should not pay for torch
 
 MANIFEST_NAME = "sweep.json"
 ERRORS_DIR = "errors"
-SCHEDULES = ("fixed", "random-episode", "switch-on-success", "uniform", "segment", "adaptive", "learned")
+SCHEDULES = ("fixed", "random-episode", "switch-on-success", "uniform", "segment", "adaptive", "learned",
+             "composed")
 """Behaviour schedules (design.md); validation asks `iu.agent.SCHEDULES` when it imports."""
 EPISODE_STEPS = 200  # the playroom's episode length (SceneConfig.episode_steps)
 POLL_S = 1.0  # seconds between progress polls

@@ -70,7 +70,7 @@ class TrainConfig:
     composed_test_reward; 0: not tested; a run of one head has nothing to compose and is not)."""
     schedule: str = "fixed"
     """Behaviour schedule: fixed, random-episode, switch-on-success, uniform, segment, adaptive,
-    learned."""
+    learned, composed."""
     save_replay: bool = True
     """Keep the replay buffer in checkpoints (needed for an exact resume; large for long runs)."""
     threads: int = 2
@@ -479,7 +479,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         train_reward_sum += float(rewards[intentional])
         train_steps += 1
         followed[head] += 1
-        head = schedule.step(rewards)
+        head = schedule.step(rewards, next_obs, learner)
         obs = next_obs
         if episode_end:
             episode_t = 0
