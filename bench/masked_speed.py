@@ -9,7 +9,7 @@ autograd learner without masks (every head reads the whole observation: one pass
 layers), on the same fixed batch of the playroom's dimensions, in alternating rounds within one
 process, so that the ratio holds on a shared, noisy machine; the rate reported is the median
 over rounds. The ratio is what the masks cost; with M masks the shared layers' matmuls alone
-are M times the unmasked learner's.
+are M times the unmasked learner's. On the CPU (`python -m bench --device` does not move it).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ def measure(experiment: str, K: int, batch: int = 64, seconds: float = 4.0, roun
     rates = alternating_rates({"masked_updates_per_s": lambda: masked.update(b),
                                "unmasked_updates_per_s": lambda: plain.update(b)}, seconds, rounds)
     out = {"experiment": experiment, "K": K, "batch": batch, "masks": int(masked.state.critic.mask_groups.shape[0]),
-           "threads": torch.get_num_threads(), **rates}
+           "device": "cpu", "threads": torch.get_num_threads(), **rates}
     out["masked_ms"] = 1e3 / out["masked_updates_per_s"]
     out["ratio"] = out["masked_updates_per_s"] / out["unmasked_updates_per_s"]
     return out

@@ -225,6 +225,9 @@ def test_learned_schedule_resumes_mid_episode_and_checks_its_options():
 def test_schedules_by_name_and_state_round_trip():
     assert set(SCHEDULES) == {"fixed", "random-episode", "switch-on-success", "uniform", "segment", "adaptive",
                               "learned", "composed"}
+    from iu.experiments import sweep
+
+    assert sweep.SCHEDULES == tuple(SCHEDULES)  # the sweep's list without importing the agent
     with pytest.raises(ValueError, match="fixed.*random-episode.*switch-on-success.*uniform.*segment.*adaptive.*learned"
                                          ".*composed"):
         make_schedule("greedy", 3, 0)
@@ -258,8 +261,24 @@ def test_composed_schedule_follows_the_intentional_critics_choice_in_its_episode
     # Chosen at the start and after every third step, held in between.
     assert heads == [0, 0, 0, 3, 3, 3, 1, 1, 1, 4, 4, 4, 2]
     assert all(h.tolist() == [4] and not others for _, h, others in learner.asked)  # the intentional critic
-    with pytest.raises(ValueError, match="needs obs and learner"):
-        s.start_episode(None, None)
+    # After an episode's last step (obs None) no choice is made: the next start makes it.
+    asked = len(learner.asked)
+    assert [s.step(np.zeros(5), None, learner) for _ in range(2)] == [2, 2] and len(learner.asked) == asked
+    # The learner is needed in every episode, composed or not (and obs at the start).
+    never = make_schedule("composed", 5, 4, rng=0, composed_prob=0.0)
+    with pytest.raises(ValueError, match="needs the observation and learner at start_episode"):
+        never.start_episode(np.zeros(2), None)
+    never.start_episode(np.zeros(2), learner)
+    with pytest.raises(ValueError, match="needs the learner at step"):
+        never.step(np.zeros(5), np.zeros(2))
+    # One head: nothing to choose, the critic is not asked.
+    one = make_schedule("composed", 1, 0, rng=0, composed_prob=1.0)
+    assert set(_episode_composed(one, 12, learner, np.zeros(2))) == {0} and len(learner.asked) == asked
+
+
+def _episode_composed(schedule, steps, learner, obs):
+    return [schedule.start_episode(obs, learner)] + [schedule.step(np.zeros(schedule.num_heads), obs, learner)
+                                                     for _ in range(steps)]
 
 
 def test_composed_schedule_mixes_composed_and_segment_episodes_and_resumes():
@@ -267,8 +286,7 @@ def test_composed_schedule_mixes_composed_and_segment_episodes_and_resumes():
     s = make_schedule("composed", 4, 0, rng=1, steps=5, hold=2, composed_prob=0.3)
     kinds = []
     for _ in range(400):
-        heads = [s.start_episode(np.zeros(2), learner)] + [s.step(np.zeros(4), np.zeros(2), learner)
-                                                         for _ in range(19)]
+        heads = _episode_composed(s, 19, learner, np.zeros(2))
         kinds.append(s.composed)
         if s.composed:
             assert set(heads) == {0}  # the fake critic always picks head 0
@@ -276,16 +294,23 @@ def test_composed_schedule_mixes_composed_and_segment_episodes_and_resumes():
             assert all(len(set(heads[i:i + 5])) == 1 for i in range(0, 20, 5))
     assert abs(np.mean(kinds) - 0.3) < 0.07
     assert len(learner.asked) == 10 * sum(kinds)  # only composed episodes ask the critic, once per hold
-    # Mid-episode state travels: the episode's kind, the count and the generator.
-    a = make_schedule("composed", 4, 0, rng=2, steps=5, hold=2, composed_prob=0.5)
-    for _ in range(3):
-        a.start_episode(np.ones(2), learner)
-        [a.step(np.zeros(4), np.ones(2), learner) for _ in range(7)]
-    b = make_schedule("composed", 4, 0, rng=3, steps=5, hold=2, composed_prob=0.5)
-    b.load_state_dict(a.state_dict())
-    assert (b.composed, b.count, b.head) == (a.composed, a.count, a.head)
-    rest = [np.full(2, float(t % 4)) for t in range(30)]
-    assert [a.step(np.zeros(4), o, learner) for o in rest] == [b.step(np.zeros(4), o, learner) for o in rest]
+    # Mid-episode state travels, in a composed episode and in a segment one: the episode's kind,
+    # the count and the generator.
+    for composed in (True, False):
+        a = make_schedule("composed", 4, 0, rng=2, steps=5, hold=2, composed_prob=0.5)
+        while True:
+            _episode_composed(a, 7, learner, np.ones(2))
+            if a.composed == composed:
+                break
+        b = make_schedule("composed", 4, 0, rng=3, steps=5, hold=2, composed_prob=0.5)
+        b.composed = not composed
+        b.load_state_dict(a.state_dict())
+        assert (b.composed, b.count, b.head) == (a.composed, a.count, a.head) and a.count == (1 if composed else 2)
+        rest = [np.full(2, float(t % 4)) for t in range(30)]
+        steps_a = [a.step(np.zeros(4), o, learner) for o in rest]
+        assert steps_a == [b.step(np.zeros(4), o, learner) for o in rest]
+        if composed:  # saved one step into a hold of 2: the fake critic's choices at every second step
+            assert steps_a[0::2] == steps_a[1::2] == [int(o[0]) for o in rest[0::2]]
     for bad in (dict(hold=0), dict(hold=1.5), dict(composed_prob=1.5), dict(steps=0)):
         with pytest.raises(ValueError, match="needs"):
             make_schedule("composed", 4, 0, **bad)

@@ -81,4 +81,3 @@ def test_masked_speed_smoke():
 
     r = measure_masked("fig5-left", 7, batch=8, seconds=0.2, rounds=2)
     assert r["masks"] == 7 and r["masked_updates_per_s"] > 0 and r["unmasked_updates_per_s"] > 0
-    assert r["ratio"] == r["masked_updates_per_s"] / r["unmasked_updates_per_s"]

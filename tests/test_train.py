@@ -339,24 +339,34 @@ def test_composed_evaluations_sum_every_episodes_choices_and_a_single_head_run_h
 
 
 def test_composed_schedule_asks_the_intentional_critic_at_the_states_reached_and_resumes(tmp_path, monkeypatch):
-    """The training loop hands the composed schedule each observation reached and the learner;
-    a resumed run is the uninterrupted one."""
+    """The training loop hands the composed schedule each observation reached and the learner,
+    and follows the head it chooses; a resumed run is the uninterrupted one."""
     from iu.agent.learner import Learner
 
-    asked = []
-    choice = Learner.critic_choice
+    asked, acted = [], []  # critic_choice's observations; each training step's (observation, head)
+    act = Learner.act
 
     def recording_choice(self, obs, heads, others_only=False):
         asked.append((obs.copy(), np.array(heads)))
-        return choice(self, obs, heads, others_only)
+        return np.array([2])  # a head other than the intentional one (4), followed until the next choice
+
+    def recording_act(self, obs, heads):
+        if np.ndim(heads) == 0:
+            acted.append((obs[0].copy(), int(heads)))
+        return act(self, obs, heads)
 
     monkeypatch.setattr(Learner, "critic_choice", recording_choice)
+    monkeypatch.setattr(Learner, "act", recording_act)
     whole = read_metrics(train(tiny(tmp_path / "whole", schedule="composed"), progress=False))
     config = json.loads((tmp_path / "whole" / "config.json").read_text())
-    assert asked and all(h.tolist() == [config["intentional_index"]] for _, h in asked)
-    # Each composed episode of 200 steps asks at its start and after every 10th step.
-    obs_dim = load_run(tmp_path / "whole").learner.obs_dim
-    assert len(asked) % 21 == 0 and all(o.shape == (1, obs_dim) for o, _ in asked)
+    assert config["intentional_index"] == 4 and all(h.tolist() == [4] for _, h in asked)
+    # Each composed episode (every step follows head 2) asks at its start and after every 10th
+    # step but the last, at the observation then acted on; a segment episode never asks.
+    episodes = [acted[i:i + 200] for i in range(0, 800, 200)]
+    composed = [e for e in episodes if all(h == 2 for _, h in e)]
+    assert 0 < len(composed) < 4 and len(asked) == 20 * len(composed)
+    expected = [obs for e in composed for obs, _ in e[::10]]
+    assert all(np.array_equal(o[0], x) for (o, _), x in zip(asked, expected, strict=True))
     train(tiny(tmp_path / "split", steps=400, schedule="composed"), progress=False)
     resumed = read_metrics(train(tiny(tmp_path / "split", steps=800, schedule="composed"), resume=True, progress=False))
     assert comparable(resumed) == comparable(whole)

@@ -5,10 +5,11 @@ i the followed head, chosen by a schedule (paper sections 2 and 5). A schedule's
 
     head = schedule.start_episode(obs, learner)  # at reset; obs: the first observation
     head = schedule.step(rewards, obs, learner)  # after each step; rewards: the K task rewards,
-                                                 # obs: the observation reached
+                                                 # obs: the observation reached (None at an episode's end)
 
-`step` returns the head to follow at the next step (only `composed` reads its obs and learner). Each schedule (and each noise process)
-should get its own `np.random.Generator`, so that their `state_dict`s restore independently.
+`step` returns the head to follow at the next step (only `composed` reads its obs and learner).
+Each schedule (and each noise process) should get its own `np.random.Generator`, so that their
+`state_dict`s restore independently.
 """
 
 from __future__ import annotations
@@ -366,7 +367,8 @@ class Composed(Segment):
     segment schedule's (a head drawn uniformly every `steps` steps), so that every head's own
     actor keeps acting. Where the composition reaches the intentional reward, the replay holds
     it, and the intentional actor's own choices are tried where its critic rates them best.
-    Needs obs and learner at `start_episode` and `step`."""
+    Needs the learner at `start_episode` and `step`, and the observation, except after an
+    episode's last step (obs None), where no choice is made: the next episode's start makes it."""
 
     name = "composed"
 
@@ -384,22 +386,32 @@ class Composed(Segment):
     def _choose(self) -> int:
         if not self.composed:
             return super()._choose()
-        if self._obs is None or self._learner is None:
-            raise ValueError("the composed schedule needs obs and learner at start_episode and step")
+        self.count = 0
+        if self.num_heads == 1:  # nothing to choose from
+            self.head = 0
+            return self.head
         obs = np.asarray(self._obs, dtype=np.float32).reshape(1, -1)
         self.head = int(self._learner.critic_choice(obs, np.array([self.intentional]))[0])
-        self.count = 0
         return self.head
 
+    def _check(self, obs, learner, where: str) -> None:
+        if learner is None or (obs is None and where == "start_episode"):
+            raise ValueError(f"the composed schedule needs the {'observation and ' * (where == 'start_episode')}"
+                             f"learner at {where}")
+
     def start_episode(self, obs=None, learner=None) -> int:
+        self._check(obs, learner, "start_episode")
         self.composed = bool(self.rng.random() < self.composed_prob)
         self._obs, self._learner = obs, learner
         return self._choose()
 
     def step(self, rewards: np.ndarray, obs=None, learner=None) -> int:
+        self._check(obs, learner, "step")
         self._obs, self._learner = obs, learner
         self.count += 1
         if self.count == (self.hold if self.composed else self.steps):
+            if obs is None and self.composed:  # the episode ended: its successor's start chooses
+                return self.head
             return self._choose()
         return self.head
 

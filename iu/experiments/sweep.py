@@ -84,7 +84,7 @@ class SweepConfig:
     """Task counts to compare (each one of the preset's streams); default all of the preset's."""
     schedules: list[str] = field(default_factory=lambda: ["fixed"])
     """Behaviour schedules to compare: fixed, random-episode, switch-on-success, uniform, segment, adaptive,
-    learned."""
+    learned, composed."""
     steps: int = 20_000
     """Environment steps of every run (the preset's full budget is `presets.get(name).full_steps`)."""
     eval_every: int = 5_000

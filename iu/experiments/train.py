@@ -479,7 +479,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         train_reward_sum += float(rewards[intentional])
         train_steps += 1
         followed[head] += 1
-        head = schedule.step(rewards, next_obs, learner)
+        head = schedule.step(rewards, None if episode_end else next_obs, learner)
         obs = next_obs
         if episode_end:
             episode_t = 0
