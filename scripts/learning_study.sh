@@ -31,6 +31,7 @@ case "$variant" in
   default-task-inputs)   flags="--agent default --head-inputs task" ;;
   default-task-inputs-segment) flags="--agent default --head-inputs task --schedule segment" ;;
   default-task-inputs-composed) flags="--agent default --head-inputs task --schedule composed" ;;
+  default-task-inputs-composed-preact-0.01) flags="--agent default --head-inputs task --schedule composed --preact-l2 0.01" ;;
   default-task-inputs-learned) flags="--agent default --head-inputs task --schedule learned" ;;
   default-task-inputs-segment-preact-0.01) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01" ;;
   default-task-inputs-segment-preact-0.01-rewarded) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --rewarded-fraction 0.5" ;;
