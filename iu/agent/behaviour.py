@@ -208,12 +208,16 @@ class Segment(Schedule):
         self.head, self.count = int(self.rng.integers(self.num_heads)), 0
         return self.head
 
+    def _period(self) -> int:
+        """The steps a segment lasts."""
+        return self.steps
+
     def start_episode(self, obs=None, learner=None) -> int:
         return self._choose()
 
     def step(self, rewards: np.ndarray, obs=None, learner=None) -> int:
         self.count += 1
-        if self.count == self.steps:
+        if self.count == self._period():
             return self._choose()
         return self.head
 
@@ -387,6 +391,8 @@ class Composed(Segment):
         if not self.composed:
             return super()._choose()
         self.count = 0
+        if self._obs is None:  # after an episode's last step: its successor's start chooses
+            return self.head
         if self.num_heads == 1:  # nothing to choose from
             self.head = 0
             return self.head
@@ -394,26 +400,21 @@ class Composed(Segment):
         self.head = int(self._learner.critic_choice(obs, np.array([self.intentional]))[0])
         return self.head
 
-    def _check(self, obs, learner, where: str) -> None:
-        if learner is None or (obs is None and where == "start_episode"):
-            raise ValueError(f"the composed schedule needs the {'observation and ' * (where == 'start_episode')}"
-                             f"learner at {where}")
+    def _period(self) -> int:
+        return self.hold if self.composed else self.steps
 
     def start_episode(self, obs=None, learner=None) -> int:
-        self._check(obs, learner, "start_episode")
+        if obs is None or learner is None:
+            raise ValueError("the composed schedule needs the observation and learner at start_episode")
         self.composed = bool(self.rng.random() < self.composed_prob)
         self._obs, self._learner = obs, learner
         return self._choose()
 
     def step(self, rewards: np.ndarray, obs=None, learner=None) -> int:
-        self._check(obs, learner, "step")
+        if learner is None:
+            raise ValueError("the composed schedule needs the learner at step")
         self._obs, self._learner = obs, learner
-        self.count += 1
-        if self.count == (self.hold if self.composed else self.steps):
-            if obs is None and self.composed:  # the episode ended: its successor's start chooses
-                return self.head
-            return self._choose()
-        return self.head
+        return super().step(rewards)
 
     def state_dict(self) -> dict[str, Any]:
         return {**super().state_dict(), "composed": self.composed}
