@@ -4,7 +4,10 @@
 # episodes of the intentional head, 10 of every other head, each also played composed from all the
 # heads by its critic every 10 steps, float32, one torch thread). A run folder that exists is
 # resumed (and from then on also evaluated composed).
-#   scripts/learning_study.sh VARIANT TASKS SEED STEPS [EXPERIMENT]   e.g. td3hp-n5-clip 18 0 100000
+#   scripts/learning_study.sh VARIANT TASKS SEED STEPS [EXPERIMENT [FROM]]   e.g. td3hp-n5-clip 18 0 100000
+# FROM (for the variants that change only the agent's losses, "fork" below): a run folder whose
+# checkpoint (networks, optimisers, replay, step) and metrics are copied and continued with this
+# variant's agent, so that the change is measured against FROM's own continuation.
 # The default agent's runs (variant default, or default-SCHEDULE: following that behaviour schedule)
 # go where `iu sweep --experiment EXPERIMENT --precision float32 --out sweeps/default/EXPERIMENT`
 # puts the same runs, sweeps/default/<experiment>/k<tasks>-<schedule>-s<seed>, so either command
@@ -13,7 +16,8 @@
 # tabulates both.
 set -euo pipefail
 variant=${1:?usage: scripts/learning_study.sh VARIANT TASKS SEED STEPS [EXPERIMENT]}
-tasks=${2:?tasks}; seed=${3:?seed}; steps=${4:?steps}; experiment=${5:-fig3-left}
+tasks=${2:?tasks}; seed=${3:?seed}; steps=${4:?steps}; experiment=${5:-fig3-left}; from=${6:-}
+fork=""  # the agent fields (JSON) that a run started from FROM changes
 # Every other variant is the paper agent with the changes its name lists.
 td3hp="--tau 0.005 --critic-l2 0 --actor-lr 0.001 --critic-lr 0.001"
 schedule=fixed
@@ -35,6 +39,10 @@ case "$variant" in
   default-task-inputs-learned) flags="--agent default --head-inputs task --schedule learned" ;;
   default-task-inputs-segment-preact-0.01) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01" ;;
   default-task-inputs-segment-preact-0.01-rewarded) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --rewarded-fraction 0.5" ;;
+  default-task-inputs-composed-sil-3) flags="--agent default --head-inputs task --schedule composed --self-imitation 3"
+                         fork='{"self_imitation": 3.0}' ;;
+  default-task-inputs-composed-preact-0.01-sil-3) flags="--agent default --head-inputs task --schedule composed --preact-l2 0.01 --self-imitation 3"
+                         fork='{"self_imitation": 3.0}' ;;
   default-task-inputs-segment-td3) flags="--agent default --head-inputs task --schedule segment --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-td3)           flags="--agent default --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-b256)          flags="--agent default --batch-size 256" ;;
@@ -54,6 +62,20 @@ else
   out="sweeps/learning/$name-k$tasks-s$seed"
 fi
 export OMP_NUM_THREADS=1
+if [ -n "$from" ] && [ ! -f "$out/checkpoint.pt" ]; then
+  [ -n "$fork" ] || { echo "learning_study.sh: variant $variant cannot start from another run" >&2; exit 2; }
+  [ -f "$from/checkpoint.pt" ] || { echo "learning_study.sh: $from has no checkpoint.pt" >&2; exit 2; }
+  mkdir -p "$out"
+  cp "$from/checkpoint.pt" "$from/metrics.jsonl" "$out/"
+  "$root/.venv/bin/python" - "$from" "$out" "$fork" <<'EOF'
+import json, sys
+source, out, fields = sys.argv[1:]
+config = json.load(open(f"{source}/config.json"))
+config["agent"].update(json.loads(fields))
+json.dump({**config, "out": out}, open(f"{out}/config.json", "w"), indent=2)
+EOF
+  echo "$from" > "$out/started_from"
+fi
 if [ -f "$out/checkpoint.pt" ]; then
   exec "$root/.venv/bin/iu" train --resume "$out" --steps "$steps" --threads 1 --eval-compose 10
 fi

@@ -15,7 +15,7 @@ import torch
 
 from iu.agent.config import AgentConfig
 from iu.agent.learner import Learner, _adam, critic_adam_groups, network_state
-from iu.agent.losses import action_penalty, actor_loss, td_loss, td_target
+from iu.agent.losses import action_penalty, actor_loss, self_imitation_loss, td_loss, td_target
 from iu.agent.networks import Critic
 from iu.agent.replay import Batch
 
@@ -110,7 +110,14 @@ class AutogradLearner(Learner):
                 actions = torch.tanh(u)
             else:
                 actions = s.actor(obs)
-            a_loss = actor_loss(s.critic(obs, actions))
+            q_own = s.critic(obs, actions)
+            a_loss = actor_loss(q_own)
+            if cfg.self_imitation > 0:
+                if batch.returns is None:
+                    raise ValueError("self_imitation needs batches with episode returns "
+                                     "(a ReplayBuffer made with returns=True)")
+                a_loss = a_loss + self_imitation_loss(actions, action, batch.returns, q_own, cfg.self_imitation)
+                imitated = (batch.returns > q_own.detach()).float().mean()
             if cfg.action_l2 > 0:
                 a_loss = a_loss + action_penalty(actions, obs.shape[0], self.action_dim, cfg.action_l2)
             if cfg.preact_l2 > 0:
@@ -132,6 +139,8 @@ class AutogradLearner(Learner):
         metrics = {"critic_loss": c_loss, "q_mean": q.mean()}
         if a_loss is not None:
             metrics["actor_loss"] = a_loss
+            if cfg.self_imitation > 0:
+                metrics["imitated_share"] = imitated
         if as_tensors:
             return metrics
         return {k: v.item() for k, v in metrics.items()}

@@ -173,6 +173,14 @@ class AgentConfig:
     penalty, its gradient does not vanish where tanh saturates, so it keeps the heads where
     the critic's gradient still moves them (docs/learning.md)."""
 
+    self_imitation: float = 0.0
+    """Weight of self-imitation (Oh et al. 2018) on every head's actor: `self_imitation (1/B)
+    sum_j sum_i (G_i - Q_i(s_j, mu_i(s_j)))_+ (1/A) ||mu_i(s_j) - a_j||^2` added to eq. 4's loss,
+    where G_i is head i's discounted return in the replay from transition j to its episode's end
+    and a_j the replayed action: each head imitates the behaviour where the behaviour did better
+    than its critic expects of the head itself (on a rare task, the few episodes that reached
+    it). 0 (default) is the paper's actor loss; > 0 needs the autograd learner."""
+
     rewarded_fraction: float = 0.0
     """Share of each minibatch drawn from the stored transitions that reach a rare task's reward
     (its reward is positive there or within the next n_step - 1 steps of the same episode), the
@@ -250,6 +258,8 @@ class AgentConfig:
             gaps.append("actor_delay")
         if self.head_inputs != "all":
             gaps.append("head_inputs")
+        if self.self_imitation > 0:
+            gaps.append("self_imitation")
         return gaps
 
     def __post_init__(self) -> None:
@@ -287,6 +297,7 @@ class AgentConfig:
         number("rewarded_fraction", 0.0, 1.0, False, True)
         number("action_l2", 0.0, math.inf, False, True)
         number("preact_l2", 0.0, math.inf, False, True)
+        number("self_imitation", 0.0, math.inf, False, True)
         number("rare_share", 0.0, 1.0, True, False)
         number("target_noise", 0.0, math.inf, False, True)
         number("target_noise_clip", 0.0, math.inf, False, True)

@@ -82,6 +82,22 @@ def action_penalty(actions: torch.Tensor, batch_size: int, action_dim: int, weig
     return actions.pow(2).sum() * (weight / (batch_size * action_dim))
 
 
+def self_imitation_loss(actions: torch.Tensor, behaviour_action: torch.Tensor, returns: torch.Tensor,
+                        q_at_own_actions: torch.Tensor, weight: float) -> torch.Tensor:
+    """`weight (1/B) sum_j sum_i (G_j^i - Q_i(s_j, mu_i(s_j)))_+ (1/A) ||mu_i(s_j) - a_j||^2`:
+    self-imitation learning's policy loss (Oh et al. 2018, eq. 2, `-log pi(a|s) (R - V(s))_+`),
+    for deterministic heads, with the head's critic at its own action as V, added to eq. 4's
+    actor loss (`AgentConfig.self_imitation`).
+
+    `actions` (B, K, A): every head's action; `behaviour_action` (B, A): the replayed a_j;
+    `returns` (B, K): head i's discounted return from transition j to its episode's end (NaN,
+    never imitated, while the episode is unfinished); `q_at_own_actions` (B, K). No gradient
+    flows through the weights `(G - Q)_+`."""
+    advantage = (returns - q_at_own_actions.detach()).nan_to_num(nan=0.0).clamp_min(0.0)
+    squared = (actions - behaviour_action.unsqueeze(1)).pow(2).mean(dim=2)  # (B, K)
+    return weight * (advantage * squared).sum(dim=1).mean()
+
+
 def action_penalty_grad(actions: torch.Tensor, batch_size: int, action_dim: int, weight: float) -> torch.Tensor:
     """The gradient of `action_penalty` wrt `actions` (their layout)."""
     return actions * (2.0 * weight / (batch_size * action_dim))

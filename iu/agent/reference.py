@@ -62,8 +62,8 @@ def critic_forward(critic: Critic, obs: torch.Tensor, action: torch.Tensor) -> t
 class ReferenceLearner:
     """The update of `iu.agent.learner.Learner`, written the plain way: per-head loops, default
     (per-parameter) Adam, the actor loss backpropagated into everything (the critic's gradients
-    are discarded by its next `zero_grad`), a per-parameter soft update loop. n-step batches
-    and clipped targets as `AgentConfig` says; not the autograd learner's TD3 options."""
+    are discarded by its next `zero_grad`), a per-parameter soft update loop. n-step batches,
+    clipped targets and self-imitation as `AgentConfig` says; not the autograd learner's TD3 options."""
 
     def __init__(self, config: AgentConfig, actor: Actor, critic: Critic):
         self.config = config
@@ -90,7 +90,12 @@ class ReferenceLearner:
 
         u = actor_preactivations(self.actor, obs)
         actions = torch.tanh(u)
-        a_loss = actor_loss(critic_forward(self.critic, obs, actions))
+        q_own = critic_forward(self.critic, obs, actions)
+        a_loss = actor_loss(q_own)
+        for i in range(actions.shape[1] if cfg.self_imitation > 0 else 0):  # head by head
+            better = torch.where(torch.isnan(batch.returns[:, i]), 0.0, batch.returns[:, i] - q_own[:, i].detach())
+            distance = (actions[:, i] - batch.action).pow(2).mean(dim=1)
+            a_loss = a_loss + cfg.self_imitation * (better.clamp(min=0.0) * distance).mean()
         if cfg.action_l2 > 0:
             a_loss = a_loss + action_penalty(actions, obs.shape[0], actions.shape[2], cfg.action_l2)
         if cfg.preact_l2 > 0:

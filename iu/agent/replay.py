@@ -22,6 +22,10 @@ class Batch(NamedTuple):
     """(B,) float: how many rewards `rewards` sums (an n-step return's n_j, at most the replay's
     n_step; fewer where the episode or the stored stream ends first), so the bootstrap from
     `next_obs` is discounted by gamma^steps; None means one-step transitions."""
+    returns: torch.Tensor | None = None
+    """(B, K): every task's discounted return from the transition to its episode's end,
+    `sum_{k >= 0} gamma^k r_{j+k}` (no bootstrap: a lower bound where a time limit ended it),
+    NaN while the episode is unfinished; None unless the replay keeps returns."""
 
     @property
     def discount_mask(self) -> torch.Tensor:
@@ -46,6 +50,10 @@ class ReplayBuffer:
     with `last`: a time limit, which still bootstraps, or a terminal, which does not) or where
     the newest stored transition is reached. A return never crosses an episode boundary.
 
+    With `returns`, it also keeps every transition's discounted return to its episode's end
+    (`Batch.returns`), computed when the episode's last transition is stored (NaN until then)
+    and, on `load_state_dict`, from the stored rewards: checkpoints do not hold them.
+
     With `rewarded_fraction` f > 0, round(f B) of a batch's B rows are drawn uniformly from the
     *rewarded pool* instead: the transitions whose return (as sampled: up to n_step rewards of
     the same episode) holds a positive reward of a rare task, a task rewarded in fewer than
@@ -59,7 +67,7 @@ class ReplayBuffer:
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, num_rewards: int,
                  seed: int = 0, device: str | torch.device = "cpu", n_step: int = 1, gamma: float = 0.99,
-                 rewarded_fraction: float = 0.0, rare_share: float = 0.05):
+                 rewarded_fraction: float = 0.0, rare_share: float = 0.05, returns: bool = False):
         for name, v in (("capacity", capacity), ("obs_dim", obs_dim), ("action_dim", action_dim),
                         ("num_rewards", num_rewards), ("n_step", n_step)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
@@ -86,6 +94,10 @@ class ReplayBuffer:
         self._pos = 0
         self._size = 0
         self._rng = np.random.default_rng(seed)
+        # Episode returns (`returns`): one row per transition, and how many of the newest rows
+        # belong to the unfinished episode (their returns are NaN until its last one is stored).
+        self._returns = np.zeros((self.capacity, k), dtype=np.float32) if returns else None
+        self._episode_rows = 0
 
     def __len__(self) -> int:
         return self._size
@@ -104,9 +116,14 @@ class ReplayBuffer:
         row[c[4]] = 1.0 if terminal else 0.0
         row[c[5]] = 1.0 if (terminal if last is None else last) else 0.0
         self._data[self._pos] = row
+        if self._returns is not None:
+            self._returns[self._pos] = np.nan
+            self._episode_rows += 1
         self._pos = (self._pos + 1) % self.capacity
         self._size = min(self._size + 1, self.capacity)
         self._added_since_pool += 1
+        if self._returns is not None and row[c[5]]:
+            self._finish_episode()
 
     def add_batch(self, obs, action, rewards, next_obs, terminal, last=None) -> None:
         """Store N transitions at once (arrays with a leading N axis), in order (`last` as in
@@ -130,6 +147,31 @@ class ReplayBuffer:
         self._pos = int((self._pos + n) % self.capacity)
         self._size = min(self._size + n, self.capacity)
         self._added_since_pool += n
+        if self._returns is not None:
+            self._returns[idx] = np.nan
+            ends = np.flatnonzero(rows[:, -1] != 0)
+            # rows of the unfinished episode stored before this batch (overwritten if it overfills the ring)
+            before = self._episode_rows if n <= self.capacity else 0
+            for e, prev in zip(ends, np.concatenate([[-1], ends[:-1]])):
+                self._episode_rows = (before if prev < 0 else 0) + int(e - prev)
+                self._finish_episode(int(idx[e]) + 1)
+            self._episode_rows = min(self.capacity, (before if not len(ends) else 0)
+                                     + len(rows) - (int(ends[-1]) + 1 if len(ends) else 0))
+
+    def _finish_episode(self, end: int | None = None) -> None:
+        """Fill the returns of the episode whose last transition is stored just before storage
+        row `end` (default: the write position): its `_episode_rows` newest rows."""
+        end = self._pos if end is None else end
+        length = min(self._episode_rows, self.capacity)
+        rows = (end - length + np.arange(length)) % self.capacity
+        rewards = self._data[rows, self._cols[2]:self._cols[3]]
+        g = np.zeros(self.num_rewards, dtype=np.float64)
+        out = np.empty_like(rewards)
+        for t in range(length - 1, -1, -1):  # G_t = r_t + gamma G_{t+1}, from the episode's end
+            g = rewards[t] + self.gamma * g
+            out[t] = g
+        self._returns[rows] = out
+        self._episode_rows = 0
 
     def sample(self, batch_size: int) -> Batch:
         """`batch_size` transitions drawn uniformly (with replacement) from the filled part, or
@@ -143,7 +185,12 @@ class ReplayBuffer:
         if self.device.type != "cpu":
             t = t.to(self.device, non_blocking=True)
         obs, action, rewards, next_obs, terminal, _ = torch.split(t, self._widths, dim=1)
-        return Batch(obs, action, rewards, next_obs, terminal[:, 0])
+        return Batch(obs, action, rewards, next_obs, terminal[:, 0], returns=self._sampled_returns(idx))
+
+    def _sampled_returns(self, idx: np.ndarray) -> torch.Tensor | None:
+        if self._returns is None:
+            return None
+        return torch.from_numpy(self._returns[idx]).to(self.device)
 
     def _sample_rows(self, batch_size: int) -> np.ndarray:
         if self.rewarded_fraction == 0.0:
@@ -226,7 +273,7 @@ class ReplayBuffer:
         if self.device.type != "cpu":
             t = t.to(self.device, non_blocking=True)
         obs, action, rewards_t, next_obs, terminal, steps_t = torch.split(t, self._widths, dim=1)
-        return Batch(obs, action, rewards_t, next_obs, terminal[:, 0], steps_t[:, 0])
+        return Batch(obs, action, rewards_t, next_obs, terminal[:, 0], steps_t[:, 0], self._sampled_returns(idx))
 
     def state_dict(self) -> dict[str, Any]:
         """The filled rows (in storage order, one float32 tensor), the ring position and the
@@ -288,6 +335,23 @@ class ReplayBuffer:
         self._pool = None if pool is None else np.asarray(pool, dtype=np.int64)
         self._added_since_pool = int(state.get("added_since_pool", 0))
         self._pool_size_at_build, self._rare_at_build = (int(x) for x in state.get("pool_built_at", (0, 0)))
+        if self._returns is not None:
+            self._recompute_returns()
+
+    def _recompute_returns(self) -> None:
+        """Every stored transition's episode return from the stored rewards, as `add` computed
+        them (the same arithmetic, so a resumed run samples the same values)."""
+        order = (self._pos + np.arange(self._size)) % self.capacity if self._size == self.capacity \
+            else np.arange(self._size)
+        self._returns[order] = np.nan
+        self._episode_rows = 0
+        last = self._data[order, self._cols[5]] != 0
+        previous = -1
+        for e in np.flatnonzero(last):
+            self._episode_rows = int(e - previous)
+            self._finish_episode(int(order[e]) + 1)
+            previous = e
+        self._episode_rows = int(len(order) - 1 - previous)
 
     def _with_last_column(self, data: np.ndarray, pos: int) -> np.ndarray:
         """Rows of the layout without `last`, with it added: a transition ends its episode where

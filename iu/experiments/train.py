@@ -360,6 +360,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         agent_cfg.replay_size, obs_dim, action_dim, num_heads, seed=config.seed, device=agent_cfg.device,
         n_step=agent_cfg.n_step, gamma=agent_cfg.gamma,
         rewarded_fraction=agent_cfg.rewarded_fraction, rare_share=agent_cfg.rare_share,
+        returns=agent_cfg.self_imitation > 0,
     )
     noise = make_exploration(agent_cfg, action_dim, config.seed)
     schedule = make_schedule(config.schedule, num_heads, intentional, np.random.default_rng([config.seed, 8]))

@@ -1,0 +1,193 @@
+"""Self-imitation (`AgentConfig.self_imitation`): the replay's episode returns, the loss, and the
+autograd learner's update against the per-head reference."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from iu.agent import AutogradLearner, Batch, ReplayBuffer, agent_config, make_learner
+from iu.agent.losses import self_imitation_loss
+from iu.agent.reference import ReferenceLearner
+
+OBS, ACT = 6, 2
+GAMMA = 0.5
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+def _returns_by_hand(rewards: list[float], gamma: float = GAMMA) -> list[float]:
+    out, g = [], 0.0
+    for r in reversed(rewards):
+        g = r + gamma * g
+        out.append(g)
+    return out[::-1]
+
+
+def _store(buf: ReplayBuffer, rewards: list[float], last: list[bool], start: int = 0) -> None:
+    for t, (r, end) in enumerate(zip(rewards, last)):
+        buf.add(np.full(OBS, start + t), np.zeros(ACT), [r, 2 * r], np.zeros(OBS), last=end)
+
+
+def _stored_returns(buf: ReplayBuffer) -> dict[int, np.ndarray]:
+    """{transition t (its obs): its returns (K,)} over the stored rows."""
+    return {int(buf._data[i, 0]): buf._returns[i].copy() for i in range(len(buf))}
+
+
+def test_each_transition_holds_its_discounted_return_to_its_episode_s_end():
+    buf = ReplayBuffer(100, OBS, ACT, 2, gamma=GAMMA, returns=True)
+    rewards = [1.0, 0.0, 2.0, 4.0, 1.0, 3.0, 5.0]
+    _store(buf, rewards, [False, False, True, False, True, False, False])  # episodes 3, 2 and an unfinished 2
+    got = _stored_returns(buf)
+    expected = _returns_by_hand(rewards[:3]) + _returns_by_hand(rewards[3:5])
+    for t, g in enumerate(expected):
+        np.testing.assert_allclose(got[t], [g, 2 * g], rtol=1e-6)
+    assert np.isnan(got[5]).all() and np.isnan(got[6]).all()  # the unfinished episode: never imitated
+    buf.add(np.full(OBS, 7), np.zeros(ACT), [1.0, 2.0], np.zeros(OBS), terminal=True)  # ends it
+    got = _stored_returns(buf)
+    for t, g in zip((5, 6, 7), _returns_by_hand([3.0, 5.0, 1.0])):
+        np.testing.assert_allclose(got[t], [g, 2 * g], rtol=1e-6)
+
+
+def test_returns_across_the_ring_s_wrap_and_after_overwriting():
+    buf = ReplayBuffer(5, OBS, ACT, 2, gamma=GAMMA, returns=True)
+    rewards = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0]
+    _store(buf, rewards, [False, True, False, False, False, False, True, False])
+    got = _stored_returns(buf)  # rows hold t = 3..7: episode t = 2..6 (its t = 2 overwritten), then 7
+    assert sorted(got) == [3, 4, 5, 6, 7]
+    for t, g in zip(range(2, 7), _returns_by_hand(rewards[2:7])):
+        if t >= 3:
+            np.testing.assert_allclose(got[t], [g, 2 * g], rtol=1e-6)
+    assert np.isnan(got[7]).all()
+
+
+def test_add_batch_and_a_reloaded_state_give_the_returns_that_add_gives():
+    rng = np.random.default_rng(0)
+    n = 57
+    rewards = rng.random((n, 2)).astype(np.float32)
+    last = rng.random(n) < 0.15
+    obs = np.arange(n, dtype=np.float32)[:, None].repeat(OBS, 1)
+    one = ReplayBuffer(40, OBS, ACT, 2, gamma=0.9, returns=True)
+    for i in range(n):
+        one.add(obs[i], np.zeros(ACT), rewards[i], obs[i], last=bool(last[i]))
+    batched = ReplayBuffer(40, OBS, ACT, 2, gamma=0.9, returns=True)
+    for lo, hi in ((0, 9), (9, 30), (30, 31), (31, n)):  # episodes that span batches
+        batched.add_batch(obs[lo:hi], np.zeros((hi - lo, ACT)), rewards[lo:hi], obs[lo:hi],
+                          np.zeros(hi - lo), last[lo:hi])
+    reloaded = ReplayBuffer(40, OBS, ACT, 2, gamma=0.9, returns=True)
+    reloaded.load_state_dict(one.state_dict())  # checkpoints do not hold returns: recomputed
+    for other in (batched, reloaded):
+        np.testing.assert_array_equal(other._returns, one._returns)  # NaNs in the same places
+        assert other._episode_rows == one._episode_rows
+    for buf in (one, reloaded):  # and the next episode's end fills the same rows
+        buf.add(obs[0], np.zeros(ACT), [1.0, 1.0], obs[0], last=True)
+    np.testing.assert_array_equal(reloaded._returns, one._returns)
+
+
+@pytest.mark.parametrize("n_step", [1, 3])
+def test_sampled_batches_carry_the_returns_of_their_transitions(n_step):
+    buf = ReplayBuffer(50, OBS, ACT, 2, gamma=GAMMA, n_step=n_step, returns=True)
+    rewards = [float(t % 4) for t in range(30)]
+    _store(buf, rewards, [t % 10 == 9 for t in range(30)])
+    batch = buf.sample(64)
+    by_t = _stored_returns(buf)
+    for o, g in zip(batch.obs[:, 0].tolist(), batch.returns.numpy()):
+        np.testing.assert_array_equal(g, by_t[int(o)])
+    plain = ReplayBuffer(50, OBS, ACT, 2, n_step=n_step)
+    _store(plain, rewards, [t % 10 == 9 for t in range(30)])
+    assert plain.sample(4).returns is None  # kept only when asked for
+
+
+def test_the_loss_weights_the_distance_to_the_replayed_action_by_the_return_s_excess():
+    actions = torch.tensor([[[0.5, 0.5], [0.0, 0.0]], [[1.0, -1.0], [0.2, 0.2]]])  # (B=2, K=2, A=2)
+    behaviour = torch.tensor([[0.0, 0.5], [1.0, 0.0]])
+    returns = torch.tensor([[3.0, 10.0], [float("nan"), 1.0]])
+    q = torch.tensor([[1.0, 12.0], [0.0, 0.5]])
+    # (j, i) = (0, 0): excess 2, distance (0.25 + 0) / 2; (0, 1): G < Q; (1, 0): unfinished (NaN);
+    # (1, 1): excess 0.5, distance (0.64 + 0.04) / 2.
+    expected = 3.0 * (2.0 * 0.125 + 0.5 * 0.34) / 2
+    loss = self_imitation_loss(actions, behaviour, returns, q, weight=3.0)
+    assert loss.item() == pytest.approx(expected, rel=1e-6)
+    q.requires_grad_(True)
+    actions.requires_grad_(True)
+    self_imitation_loss(actions, behaviour, returns, q, weight=3.0).backward()
+    assert q.grad is None  # the weights are not trained
+    # d/d mu_0(s_0) = 3 * 2 * 2 (mu - a) / (2 * 2): only where imitated
+    torch.testing.assert_close(actions.grad[0, 0], torch.tensor([1.5, 0.0]))
+    assert (actions.grad[0, 1] == 0).all() and (actions.grad[1, 0] == 0).all()
+
+
+def _batch_with_returns(B, K, seed):
+    g = torch.Generator().manual_seed(seed)
+    returns = torch.rand(B, K, generator=g) * 40
+    returns[::7] = float("nan")
+    return Batch(torch.randn(B, OBS, generator=g), torch.rand(B, ACT, generator=g) * 2 - 1,
+                 torch.rand(B, K, generator=g) * 3, torch.randn(B, OBS, generator=g), torch.zeros(B),
+                 returns=returns)
+
+
+@pytest.mark.parametrize("masked", [False, True])
+def test_the_autograd_learner_makes_the_per_head_reference_update(masked):
+    masks = torch.tensor([[1, 1, 0, 0, 0, 0], [1, 1, 1, 1, 0, 0], [1, 1, 1, 1, 1, 1]], dtype=torch.float32)
+    cfg = agent_config("paper", actor_hidden=32, critic_hidden=48, batch_size=16, replay_size=1000, tau=0.05,
+                       self_imitation=2.0, head_inputs="task" if masked else "all")
+    learner = make_learner(cfg, OBS, ACT, 3, seed=3, input_masks=masks if masked else None)
+    assert isinstance(learner, AutogradLearner)
+    ref = ReferenceLearner(cfg, learner.state.actor, learner.state.critic)
+    for step in range(4):
+        batch = _batch_with_returns(16, 3, seed=step)
+        m, m_ref = learner.update(batch), ref.update(batch)
+        assert m["actor_loss"] == pytest.approx(m_ref["actor_loss"], rel=1e-5)
+        assert 0 < m["imitated_share"] < 1
+    for a, b in ((learner.state.actor, ref.actor), (learner.state.critic, ref.critic)):
+        assert max((x - y).abs().max().item() for x, y in zip(a.parameters(), b.parameters())) < 1e-5
+
+
+def test_a_head_moves_towards_the_replayed_action_only_where_the_return_beats_its_critic():
+    """With a critic that ignores the action, the actor moves by self-imitation alone: towards
+    a replayed action whose return exceeds Q, and not at all where the return falls short."""
+    moved = {}
+    for name, ret in (("better", 50.0), ("worse", 0.0)):
+        cfg = agent_config("paper", actor_hidden=32, critic_hidden=48, batch_size=16, replay_size=1000,
+                           actor_lr=1e-2, critic_lr=1e-30, self_imitation=1.0)
+        learner = make_learner(cfg, OBS, ACT, 1, seed=0)
+        with torch.no_grad():
+            learner.state.critic.u.zero_()  # Q no longer depends on the action
+            learner.state.critic.d.fill_(10.0)  # Q ~ 10: below the return 50, above 0
+        obs = torch.randn(16, OBS, generator=torch.Generator().manual_seed(5))
+        before = learner.state.actor(obs)[:, 0].detach()
+        for _ in range(50):
+            learner.update(Batch(obs, torch.full((16, ACT), 0.7), torch.zeros(16, 1), obs, torch.zeros(16),
+                                 returns=torch.full((16, 1), ret)))
+        after = learner.state.actor(obs)[:, 0].detach()
+        moved[name] = ((before - 0.7).abs().mean() - (after - 0.7).abs().mean()).item()
+    assert moved["better"] > 0.3
+    assert moved["worse"] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_self_imitation_needs_the_autograd_learner_and_batches_with_returns():
+    with pytest.raises(ValueError, match="self_imitation"):
+        agent_config("default", self_imitation=1.0, learner="fast")
+    with pytest.raises(ValueError, match="self_imitation"):
+        agent_config("default", self_imitation=-1.0)
+    cfg = agent_config("paper", actor_hidden=32, critic_hidden=48, batch_size=16, self_imitation=1.0)
+    learner = make_learner(cfg, OBS, ACT, 2, seed=0)
+    assert learner.kind == "autograd"
+    batch = _batch_with_returns(16, 2, seed=0)
+    with pytest.raises(ValueError, match="returns"):
+        learner.update(batch._replace(returns=None))
+
+
+def test_a_batch_larger_than_the_ring_keeps_the_returns_of_what_survives():
+    rewards = np.arange(1, 9, dtype=np.float32)[:, None].repeat(2, 1)
+    last = np.array([0, 0, 0, 1, 0, 0, 1, 0], bool)
+    buf = ReplayBuffer(5, OBS, ACT, 2, gamma=GAMMA, returns=True)
+    buf.add(np.zeros(OBS), np.zeros(ACT), [9.0, 9.0], np.zeros(OBS))  # an unfinished episode, overwritten
+    obs = np.arange(8, dtype=np.float32)[:, None].repeat(OBS, 1)
+    buf.add_batch(obs, np.zeros((8, ACT)), rewards, obs, np.zeros(8), last)
+    got = _stored_returns(buf)  # t = 3..7 survive: the end of an episode (t <= 3), one whole (4-6), one unfinished
+    np.testing.assert_allclose(got[3][0], 4.0)
+    for t, g in zip((4, 5, 6), _returns_by_hand([5.0, 6.0, 7.0])):
+        np.testing.assert_allclose(got[t][0], g, rtol=1e-6)
+    assert np.isnan(got[7]).all() and buf._episode_rows == 1
