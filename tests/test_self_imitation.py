@@ -191,3 +191,14 @@ def test_a_batch_larger_than_the_ring_keeps_the_returns_of_what_survives():
     for t, g in zip((4, 5, 6), _returns_by_hand([5.0, 6.0, 7.0])):
         np.testing.assert_allclose(got[t][0], g, rtol=1e-6)
     assert np.isnan(got[7]).all() and buf._episode_rows == 1
+
+
+def test_a_batch_that_overwrites_the_start_of_the_episode_it_ends_leaves_the_next_one_unfinished():
+    buf = ReplayBuffer(4, 1, 1, 1, gamma=0.5, returns=True)
+    for t in range(2):
+        buf.add([t], [0.0], [1.0], [t], last=False)
+    obs = np.arange(2, 6, dtype=np.float32)[:, None]  # t = 2 ends the episode of t = 0, 1 (both overwritten)
+    buf.add_batch(obs, np.zeros((4, 1)), np.ones((4, 1)), obs, np.zeros(4), [True, False, False, False])
+    got = {int(buf._data[i, 0]): buf._returns[i, 0] for i in range(4)}
+    assert got[2] == 1.0 and all(np.isnan(got[t]) for t in (3, 4, 5))
+    assert buf._episode_rows == 3

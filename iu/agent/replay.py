@@ -150,8 +150,8 @@ class ReplayBuffer:
         if self._returns is not None:
             self._returns[idx] = np.nan
             ends = np.flatnonzero(rows[:, -1] != 0)
-            # rows of the unfinished episode stored before this batch (overwritten if it overfills the ring)
-            before = self._episode_rows if n <= self.capacity else 0
+            # rows of the unfinished episode stored before this batch that the batch leaves
+            before = min(self._episode_rows, self.capacity - n) if n <= self.capacity else 0
             for e, prev in zip(ends, np.concatenate([[-1], ends[:-1]])):
                 self._episode_rows = (before if prev < 0 else 0) + int(e - prev)
                 self._finish_episode(int(idx[e]) + 1)
