@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from iu.agent import AutogradLearner, Batch, ReplayBuffer, agent_config, make_learner
-from iu.agent.losses import self_imitation_loss
+from iu.agent.losses import imitation_loss
 from iu.agent.reference import ReferenceLearner
 
 OBS, ACT = 6, 2
@@ -107,11 +107,11 @@ def test_the_loss_weights_the_distance_to_the_replayed_action_by_the_return_s_ex
     # (j, i) = (0, 0): excess 2, distance (0.25 + 0) / 2; (0, 1): G < Q; (1, 0): unfinished (NaN);
     # (1, 1): excess 0.5, distance (0.64 + 0.04) / 2.
     expected = 3.0 * (2.0 * 0.125 + 0.5 * 0.34) / 2
-    loss = self_imitation_loss(actions, behaviour, returns, q, weight=3.0)
+    loss = imitation_loss(actions, behaviour, returns, q, weight=3.0)
     assert loss.item() == pytest.approx(expected, rel=1e-6)
     q.requires_grad_(True)
     actions.requires_grad_(True)
-    self_imitation_loss(actions, behaviour, returns, q, weight=3.0).backward()
+    imitation_loss(actions, behaviour, returns, q, weight=3.0).backward()
     assert q.grad is None  # the weights are not trained
     # d/d mu_0(s_0) = 3 * 2 * 2 (mu - a) / (2 * 2): only where imitated
     torch.testing.assert_close(actions.grad[0, 0], torch.tensor([1.5, 0.0]))
@@ -202,3 +202,70 @@ def test_a_batch_that_overwrites_the_start_of_the_episode_it_ends_leaves_the_nex
     got = {int(buf._data[i, 0]): buf._returns[i, 0] for i in range(4)}
     assert got[2] == 1.0 and all(np.isnan(got[t]) for t in (3, 4, 5))
     assert buf._episode_rows == 3
+
+
+# ---------------------------------------------------------------- head imitation
+
+
+@pytest.mark.parametrize("masked", [False, True])
+@pytest.mark.parametrize("options", [{"head_imitation": 2.0}, {"head_imitation": 2.0, "self_imitation": 1.0}])
+def test_head_imitation_makes_the_per_head_reference_update(masked, options):
+    masks = torch.tensor([[1, 1, 0, 0, 0, 0], [1, 1, 1, 1, 0, 0], [1, 1, 1, 1, 1, 1]], dtype=torch.float32)
+    cfg = agent_config("paper", actor_hidden=32, critic_hidden=48, batch_size=16, replay_size=1000, tau=0.05,
+                       head_inputs="task" if masked else "all", **options)
+    learner = make_learner(cfg, OBS, ACT, 3, seed=3, input_masks=masks if masked else None)
+    ref = ReferenceLearner(cfg, learner.state.actor, learner.state.critic)
+    shares = []
+    for step in range(4):
+        batch = _batch_with_returns(16, 3, seed=step)
+        draws = torch.Generator().set_state(learner.head_gen.get_state())
+        other = torch.randint(0, 3, (16,), generator=draws)
+        m, m_ref = learner.update(batch), ref.update(batch, other_heads=other)
+        assert m["actor_loss"] == pytest.approx(m_ref["actor_loss"], rel=1e-5)
+        shares.append(m["head_imitated_share"])
+    assert 0 < max(shares) < 1
+    for a, b in ((learner.state.actor, ref.actor), (learner.state.critic, ref.critic)):
+        assert max((x - y).abs().max().item() for x, y in zip(a.parameters(), b.parameters())) < 1e-5
+
+
+def test_a_head_moves_towards_another_head_s_action_only_where_its_critic_prefers_it():
+    """Every critic rises with the first action coordinate alone, and head 1 acts higher than
+    head 0 in both: the second coordinate, which no critic's gradient moves, moves in head 0
+    towards head 1's only with head imitation; head 1, whose critic values head 0's action less,
+    gets the same update of its own layers as without."""
+    after, first_step = {}, {}
+    for weight in (0.0, 1.0):
+        cfg = agent_config("paper", actor_hidden=32, critic_hidden=48, batch_size=16, replay_size=1000,
+                           actor_lr=1e-3, critic_lr=1e-30, critic_l2=0.0, head_imitation=weight)
+        learner = make_learner(cfg, OBS, ACT, 2, seed=0)
+        s = learner.state
+        with torch.no_grad():
+            s.critic.u.zero_()
+            s.critic.u[:, :, 0] = 1.0  # Q_i increasing in a_0 only
+            s.critic.v.fill_(0.01)
+            s.actor.w4.zero_()
+            s.actor.b4[0].fill_(-0.5)
+            s.actor.b4[1].fill_(0.5)
+        obs = torch.randn(16, OBS, generator=torch.Generator().manual_seed(5))
+        before = s.actor(obs).detach()
+        for step in range(10):
+            learner.update(Batch(obs, torch.zeros(16, ACT), torch.zeros(16, 2), obs, torch.zeros(16)))
+            if step == 0:  # head 1's own layers (its shared layers' inputs differ after this)
+                first_step[weight] = [p[1].detach().clone() for p in (s.actor.w3, s.actor.b3, s.actor.w4, s.actor.b4)]
+        after[weight] = s.actor(obs).detach()
+    assert torch.equal(after[0.0][:, 0, 1], before[:, 0, 1])  # the critics do not move a_1
+    assert (after[1.0][:, 0, 1] - before[:, 0, 1]).min() > 0.02  # head imitation pulls it up to head 1's
+    assert (after[1.0][:, 0, 1] < before[:, 1, 1]).all()
+    assert all(torch.equal(a, b) for a, b in zip(first_step[0.0], first_step[1.0]))
+
+
+def test_head_imitation_s_draws_come_back_from_a_checkpoint():
+    cfg = agent_config("paper", actor_hidden=32, critic_hidden=48, batch_size=16, replay_size=1000, head_imitation=1.0)
+    a = make_learner(cfg, OBS, ACT, 3, seed=0)
+    for step in range(3):
+        a.update(_batch_with_returns(16, 3, seed=step))
+    b = make_learner(cfg, OBS, ACT, 3, seed=1)
+    b.load_state_dict(a.state_dict())
+    assert torch.equal(a.head_gen.get_state(), b.head_gen.get_state())
+    with pytest.raises(ValueError, match="head_imitation"):
+        agent_config("default", head_imitation=1.0, learner="fast")

@@ -15,7 +15,7 @@ import torch
 
 from iu.agent.config import AgentConfig
 from iu.agent.learner import Learner, _adam, critic_adam_groups, network_state
-from iu.agent.losses import action_penalty, actor_loss, self_imitation_loss, td_loss, td_target
+from iu.agent.losses import action_penalty, actor_loss, imitation_loss, td_loss, td_target
 from iu.agent.networks import Critic
 from iu.agent.replay import Batch
 
@@ -65,6 +65,7 @@ class AutogradLearner(Learner):
                 p.requires_grad_(False)
             self.critic2_opt = _adam(critic_adam_groups(self.critic2, config.critic_l2), config.critic_lr)
         self.noise_gen = torch.Generator(device=self.device).manual_seed(int(seed) + 104729)
+        self.head_gen = torch.Generator(device=self.device).manual_seed(int(seed) + 130363)  # head_imitation's draws
 
     def _critics(self) -> list[tuple[Critic, Critic, torch.optim.Adam]]:
         s = self.state
@@ -116,8 +117,16 @@ class AutogradLearner(Learner):
                 if batch.returns is None:
                     raise ValueError("self_imitation needs batches with episode returns "
                                      "(a ReplayBuffer made with returns=True)")
-                a_loss = a_loss + self_imitation_loss(actions, action, batch.returns, q_own, cfg.self_imitation)
+                a_loss = a_loss + imitation_loss(actions, action, batch.returns, q_own, cfg.self_imitation)
                 imitated = (batch.returns > q_own.detach()).float().mean()
+            if cfg.head_imitation > 0:
+                with torch.no_grad():  # one other head's action per state, scored by every critic
+                    B, K = actions.shape[:2]
+                    other = torch.randint(0, K, (B,), generator=self.head_gen, device=self.device)
+                    proposal = actions[torch.arange(B, device=self.device), other]  # (B, A)
+                    q_proposal = s.critic(obs, proposal)  # (B, K): Q_i(s_j, mu_k(s_j))
+                a_loss = a_loss + imitation_loss(actions, proposal, q_proposal, q_own, cfg.head_imitation)
+                head_imitated = (q_proposal > q_own.detach()).float().mean()
             if cfg.action_l2 > 0:
                 a_loss = a_loss + action_penalty(actions, obs.shape[0], self.action_dim, cfg.action_l2)
             if cfg.preact_l2 > 0:
@@ -141,6 +150,8 @@ class AutogradLearner(Learner):
             metrics["actor_loss"] = a_loss
             if cfg.self_imitation > 0:
                 metrics["imitated_share"] = imitated
+            if cfg.head_imitation > 0:
+                metrics["head_imitated_share"] = head_imitated
         if as_tensors:
             return metrics
         return {k: v.item() for k, v in metrics.items()}
@@ -150,6 +161,7 @@ class AutogradLearner(Learner):
     def state_dict(self) -> dict[str, Any]:
         state = super().state_dict()
         state["noise_gen"] = self.noise_gen.get_state()
+        state["head_gen"] = self.head_gen.get_state()
         if self.critic2 is not None:
             state.update(critic2=self.critic2.state_dict(), target_critic2=self.target_critic2.state_dict(),
                          critic2_opt=self.critic2_opt.state_dict())
@@ -161,6 +173,8 @@ class AutogradLearner(Learner):
         super().load_state_dict(state)
         if "noise_gen" in state:
             self.noise_gen.set_state(state["noise_gen"])
+        if "head_gen" in state:  # absent in a checkpoint written before head_imitation existed
+            self.head_gen.set_state(state["head_gen"])
         if self.critic2 is not None:
             self.critic2.load_state_dict(network_state(state["critic2"]))
             self.target_critic2.load_state_dict(network_state(state["target_critic2"]))

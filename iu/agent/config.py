@@ -181,6 +181,15 @@ class AgentConfig:
     than its critic expects of the head itself (on a rare task, the few episodes that reached
     it). 0 (default) is the paper's actor loss; > 0 needs the autograd learner."""
 
+    head_imitation: float = 0.0
+    """Weight of imitation between heads: for each replayed state s_j, a head k drawn uniformly,
+    and every head i pulled towards head k's greedy action where head i's critic values it above
+    its own, `head_imitation (1/B) sum_j sum_i (Q_i(s_j, mu_k(s_j)) - Q_i(s_j, mu_i(s_j)))_+
+    (1/A) ||mu_i(s_j) - mu_k(s_j)||^2` added to eq. 4's loss: the step of generalised policy
+    improvement over the heads' actions that composing them by the critic makes at acting time
+    (`--eval-compose`), taught to the head's own actor, which the critic's gradient alone moves
+    only locally. 0 (default) is the paper's actor loss; > 0 needs the autograd learner."""
+
     rewarded_fraction: float = 0.0
     """Share of each minibatch drawn from the stored transitions that reach a rare task's reward
     (its reward is positive there or within the next n_step - 1 steps of the same episode), the
@@ -260,6 +269,8 @@ class AgentConfig:
             gaps.append("head_inputs")
         if self.self_imitation > 0:
             gaps.append("self_imitation")
+        if self.head_imitation > 0:
+            gaps.append("head_imitation")
         return gaps
 
     def __post_init__(self) -> None:
@@ -298,6 +309,7 @@ class AgentConfig:
         number("action_l2", 0.0, math.inf, False, True)
         number("preact_l2", 0.0, math.inf, False, True)
         number("self_imitation", 0.0, math.inf, False, True)
+        number("head_imitation", 0.0, math.inf, False, True)
         number("rare_share", 0.0, 1.0, True, False)
         number("target_noise", 0.0, math.inf, False, True)
         number("target_noise_clip", 0.0, math.inf, False, True)

@@ -82,20 +82,24 @@ def action_penalty(actions: torch.Tensor, batch_size: int, action_dim: int, weig
     return actions.pow(2).sum() * (weight / (batch_size * action_dim))
 
 
-def self_imitation_loss(actions: torch.Tensor, behaviour_action: torch.Tensor, returns: torch.Tensor,
-                        q_at_own_actions: torch.Tensor, weight: float) -> torch.Tensor:
-    """`weight (1/B) sum_j sum_i (G_j^i - Q_i(s_j, mu_i(s_j)))_+ (1/A) ||mu_i(s_j) - a_j||^2`:
-    self-imitation learning's policy loss (Oh et al. 2018, eq. 2, `-log pi(a|s) (R - V(s))_+`),
-    for deterministic heads, with the head's critic at its own action as V, added to eq. 4's
-    actor loss (`AgentConfig.self_imitation`).
+def imitation_loss(actions: torch.Tensor, target_action: torch.Tensor, target_value: torch.Tensor,
+                   q_at_own_actions: torch.Tensor, weight: float) -> torch.Tensor:
+    """`weight (1/B) sum_j sum_i (V_j^i - Q_i(s_j, mu_i(s_j)))_+ (1/A) ||mu_i(s_j) - a_j||^2`, added
+    to eq. 4's actor loss: every head pulled towards the action a_j where a_j is worth V_j^i, more
+    than its critic gives its own action, by that excess (no gradient flows through it).
 
-    `actions` (B, K, A): every head's action; `behaviour_action` (B, A): the replayed a_j;
-    `returns` (B, K): head i's discounted return from transition j to its episode's end (NaN,
-    never imitated, while the episode is unfinished); `q_at_own_actions` (B, K). No gradient
-    flows through the weights `(G - Q)_+`."""
-    advantage = (returns - q_at_own_actions.detach()).nan_to_num(nan=0.0).clamp_min(0.0)
-    squared = (actions - behaviour_action.unsqueeze(1)).pow(2).mean(dim=2)  # (B, K)
-    return weight * (advantage * squared).sum(dim=1).mean()
+    - Self-imitation (`AgentConfig.self_imitation`; Oh et al. 2018, eq. 2, `-log pi(a|s) (R -
+      V(s))_+`, for deterministic heads with the critic at the head's own action as V): a_j the
+      replayed action, V_j^i head i's return from transition j to its episode's end (NaN, never
+      imitated, while the episode is unfinished).
+    - Head imitation (`AgentConfig.head_imitation`): a_j another head's greedy action at s_j,
+      V_j^i = Q_i(s_j, a_j), head i's critic at it.
+
+    `actions` (B, K, A): every head's action; `target_action` (B, A); `target_value` and
+    `q_at_own_actions` (B, K)."""
+    excess = (target_value - q_at_own_actions.detach()).nan_to_num(nan=0.0).clamp_min(0.0)
+    squared = (actions - target_action.detach().unsqueeze(1)).pow(2).mean(dim=2)  # (B, K)
+    return weight * (excess.detach() * squared).sum(dim=1).mean()
 
 
 def action_penalty_grad(actions: torch.Tensor, batch_size: int, action_dim: int, weight: float) -> torch.Tensor:

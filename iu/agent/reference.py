@@ -63,7 +63,7 @@ class ReferenceLearner:
     """The update of `iu.agent.learner.Learner`, written the plain way: per-head loops, default
     (per-parameter) Adam, the actor loss backpropagated into everything (the critic's gradients
     are discarded by its next `zero_grad`), a per-parameter soft update loop. n-step batches,
-    clipped targets and self-imitation as `AgentConfig` says; not the autograd learner's TD3 options."""
+    clipped targets, self-imitation and head imitation as `AgentConfig` says; not the autograd learner's TD3 options."""
 
     def __init__(self, config: AgentConfig, actor: Actor, critic: Critic):
         self.config = config
@@ -76,7 +76,9 @@ class ReferenceLearner:
             {"params": [p for p in self.critic.parameters() if id(p) not in weights], "weight_decay": 0.0},
         ], lr=config.critic_lr, foreach=False)
 
-    def update(self, batch: Batch) -> dict[str, float]:
+    def update(self, batch: Batch, other_heads: torch.Tensor | None = None) -> dict[str, float]:
+        """`other_heads` (B,): with head_imitation, the head whose action each row proposes (the
+        draws of the learner under test)."""
         cfg = self.config
         obs, action, rewards, next_obs, terminal = batch[:5]
         clip = return_bounds(cfg.reward_min, cfg.reward_max, cfg.gamma) if cfg.target_clip else None
@@ -96,6 +98,13 @@ class ReferenceLearner:
             better = torch.where(torch.isnan(batch.returns[:, i]), 0.0, batch.returns[:, i] - q_own[:, i].detach())
             distance = (actions[:, i] - batch.action).pow(2).mean(dim=1)
             a_loss = a_loss + cfg.self_imitation * (better.clamp(min=0.0) * distance).mean()
+        if cfg.head_imitation > 0:
+            with torch.no_grad():
+                proposal = actions[torch.arange(len(obs)), other_heads]  # (B, A)
+                q_proposal = critic_forward(self.critic, obs, proposal)
+            for i in range(actions.shape[1]):
+                better = (q_proposal[:, i] - q_own[:, i].detach()).clamp(min=0.0)
+                a_loss = a_loss + cfg.head_imitation * (better * (actions[:, i] - proposal).pow(2).mean(dim=1)).mean()
         if cfg.action_l2 > 0:
             a_loss = a_loss + action_penalty(actions, obs.shape[0], actions.shape[2], cfg.action_l2)
         if cfg.preact_l2 > 0:
