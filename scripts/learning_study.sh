@@ -45,6 +45,8 @@ case "$variant" in
                          fork='{"self_imitation": 3.0}' ;;
   default-task-inputs-composed-preact-0.01-hi-5) flags="--agent default --head-inputs task --schedule composed --preact-l2 0.01 --head-imitation 5"
                          fork='{"head_imitation": 5.0}' ;;
+  default-task-inputs-segment-preact-0.01-silmean-1) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --self-imitation 1 --self-imitation-baseline mean"
+                         fork='{"self_imitation": 1.0, "self_imitation_baseline": "mean"}' ;;
   default-task-inputs-segment-td3) flags="--agent default --head-inputs task --schedule segment --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-td3)           flags="--agent default --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-b256)          flags="--agent default --batch-size 256" ;;

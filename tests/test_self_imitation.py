@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from iu.agent import AutogradLearner, Batch, ReplayBuffer, agent_config, make_learner
-from iu.agent.losses import imitation_loss
+from iu.agent.losses import imitation_loss, return_baseline
 from iu.agent.reference import ReferenceLearner
 
 OBS, ACT = 6, 2
@@ -127,11 +127,23 @@ def _batch_with_returns(B, K, seed):
                  returns=returns)
 
 
+def test_the_mean_baseline_is_each_head_s_mean_over_finished_episodes():
+    returns = torch.tensor([[3.0, 10.0], [float("nan"), 1.0], [5.0, float("nan")]])
+    torch.testing.assert_close(return_baseline(returns), torch.tensor([[4.0, 5.5]]))
+    assert torch.isnan(return_baseline(torch.full((3, 1), float("nan")))).all()  # nothing finished
+    # The loss with it: (j, i) = (0, 1) beats the mean 5.5 by 4.5, (2, 0) the mean 4 by 1.
+    actions = torch.zeros(3, 2, 2)
+    behaviour = torch.tensor([[1.0, 1.0], [1.0, 1.0], [0.0, 2.0]])
+    loss = imitation_loss(actions, behaviour, returns, return_baseline(returns).expand(3, 2), weight=1.0)
+    assert loss.item() == pytest.approx((4.5 * 1.0 + 1.0 * 2.0) / 3, rel=1e-6)
+
+
+@pytest.mark.parametrize("baseline", ["critic", "mean"])
 @pytest.mark.parametrize("masked", [False, True])
-def test_the_autograd_learner_makes_the_per_head_reference_update(masked):
+def test_the_autograd_learner_makes_the_per_head_reference_update(masked, baseline):
     masks = torch.tensor([[1, 1, 0, 0, 0, 0], [1, 1, 1, 1, 0, 0], [1, 1, 1, 1, 1, 1]], dtype=torch.float32)
     cfg = agent_config("paper", actor_hidden=32, critic_hidden=48, batch_size=16, replay_size=1000, tau=0.05,
-                       self_imitation=2.0, head_inputs="task" if masked else "all")
+                       self_imitation=2.0, self_imitation_baseline=baseline, head_inputs="task" if masked else "all")
     learner = make_learner(cfg, OBS, ACT, 3, seed=3, input_masks=masks if masked else None)
     assert isinstance(learner, AutogradLearner)
     ref = ReferenceLearner(cfg, learner.state.actor, learner.state.critic)
@@ -166,7 +178,33 @@ def test_a_head_moves_towards_the_replayed_action_only_where_the_return_beats_it
     assert moved["worse"] == pytest.approx(0.0, abs=1e-6)
 
 
+def test_the_mean_baseline_imitates_where_the_return_beats_the_batch_s_mean_whatever_the_critic_says():
+    """A critic that overvalues its head (Q ~ 100, above every return) stops the critic baseline
+    from imitating anything; the mean baseline imitates the rows above the batch's mean return."""
+    obs = torch.randn(16, OBS, generator=torch.Generator().manual_seed(5))
+    returns = torch.where(torch.arange(16) < 4, 60.0, 0.0).unsqueeze(1)  # mean 15
+    moved = {}
+    for baseline in ("critic", "mean"):
+        cfg = agent_config("paper", actor_hidden=32, critic_hidden=48, batch_size=16, replay_size=1000,
+                           actor_lr=1e-2, critic_lr=1e-30, self_imitation=1.0, self_imitation_baseline=baseline)
+        learner = make_learner(cfg, OBS, ACT, 1, seed=0)
+        with torch.no_grad():
+            learner.state.critic.u.zero_()
+            learner.state.critic.d.fill_(100.0)
+        before = learner.state.actor(obs)[:4, 0].detach()
+        for _ in range(50):
+            m = learner.update(Batch(obs, torch.full((16, ACT), 0.7), torch.zeros(16, 1), obs, torch.zeros(16),
+                                     returns=returns))
+        after = learner.state.actor(obs)[:4, 0].detach()
+        moved[baseline] = ((before - 0.7).abs().mean() - (after - 0.7).abs().mean()).item()
+        assert m["imitated_share"] == pytest.approx(0.0 if baseline == "critic" else 0.25)
+    assert moved["critic"] == pytest.approx(0.0, abs=1e-6)
+    assert moved["mean"] > 0.3
+
+
 def test_self_imitation_needs_the_autograd_learner_and_batches_with_returns():
+    with pytest.raises(ValueError, match="self_imitation_baseline"):
+        agent_config("default", self_imitation=1.0, self_imitation_baseline="median")
     with pytest.raises(ValueError, match="self_imitation"):
         agent_config("default", self_imitation=1.0, learner="fast")
     with pytest.raises(ValueError, match="self_imitation"):

@@ -15,7 +15,7 @@ import torch
 
 from iu.agent.config import AgentConfig
 from iu.agent.learner import Learner, _adam, critic_adam_groups, network_state
-from iu.agent.losses import action_penalty, actor_loss, imitation_loss, td_loss, td_target
+from iu.agent.losses import action_penalty, actor_loss, imitation_loss, return_baseline, td_loss, td_target
 from iu.agent.networks import Critic
 from iu.agent.replay import Batch
 
@@ -117,8 +117,10 @@ class AutogradLearner(Learner):
                 if batch.returns is None:
                     raise ValueError("self_imitation needs batches with episode returns "
                                      "(a ReplayBuffer made with returns=True)")
-                a_loss = a_loss + imitation_loss(actions, action, batch.returns, q_own, cfg.self_imitation)
-                imitated = (batch.returns > q_own.detach()).float().mean()
+                baseline = (q_own.detach() if cfg.self_imitation_baseline == "critic"
+                            else return_baseline(batch.returns).expand_as(q_own))
+                a_loss = a_loss + imitation_loss(actions, action, batch.returns, baseline, cfg.self_imitation)
+                imitated = (batch.returns > baseline).float().mean()
             if cfg.head_imitation > 0:
                 with torch.no_grad():  # one other head's action per state, scored by every critic
                     B, K = actions.shape[:2]

@@ -10,6 +10,7 @@ CRITIC_FORMS = ("preactivation", "additive")
 PRECISIONS = ("auto", "float32", "bfloat16")
 LEARNERS = ("auto", "fast", "autograd")
 HEAD_INPUTS = ("all", "task")
+SELF_IMITATION_BASELINES = ("critic", "mean")
 EXPLORATIONS = ("ou", "gaussian")
 AUTO_BFLOAT16_MIN_HEADS = 6
 """"auto" runs bfloat16 from this many heads on a CPU with bf16 matmul instructions. Measured on
@@ -181,6 +182,13 @@ class AgentConfig:
     than its critic expects of the head itself (on a rare task, the few episodes that reached
     it). 0 (default) is the paper's actor loss; > 0 needs the autograd learner."""
 
+    self_imitation_baseline: str = "critic"
+    """What self-imitation's return G_i must beat: "critic" (default), `Q_i(s_j, mu_i(s_j))`,
+    the head's critic at its own action (Oh et al.'s V(s)); or "mean", the mean of G_i over the
+    minibatch's finished episodes, a baseline that does not depend on the critic (MARWIL's
+    advantage with a constant baseline): where a critic overvalues its own head, as a rare
+    task's does, the critic baseline imitates almost nothing."""
+
     head_imitation: float = 0.0
     """Weight of imitation between heads: for each replayed state s_j, a head k drawn uniformly,
     and every head i pulled towards head k's greedy action where head i's critic values it above
@@ -318,7 +326,7 @@ class AgentConfig:
         if self.reward_min > self.reward_max:
             raise ValueError(f"AgentConfig.reward_min ({self.reward_min}) must not exceed "
                              f"reward_max ({self.reward_max})")
-        for name, allowed in (("learner", LEARNERS), ("head_inputs", HEAD_INPUTS), ("exploration", EXPLORATIONS), ("preset", tuple(AGENT_PRESETS))):
+        for name, allowed in (("learner", LEARNERS), ("head_inputs", HEAD_INPUTS), ("self_imitation_baseline", SELF_IMITATION_BASELINES), ("exploration", EXPLORATIONS), ("preset", tuple(AGENT_PRESETS))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"AgentConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         number("obs_norm_clip", 0.0, math.inf, True, True)

@@ -96,10 +96,18 @@ def imitation_loss(actions: torch.Tensor, target_action: torch.Tensor, target_va
       V_j^i = Q_i(s_j, a_j), head i's critic at it.
 
     `actions` (B, K, A): every head's action; `target_action` (B, A); `target_value` and
-    `q_at_own_actions` (B, K)."""
+    `q_at_own_actions` (B, K). Self-imitation with the baseline "mean" passes the heads' mean
+    returns (`return_baseline`) in place of `q_at_own_actions`."""
     excess = (target_value - q_at_own_actions.detach()).nan_to_num(nan=0.0).clamp_min(0.0)
     squared = (actions - target_action.detach().unsqueeze(1)).pow(2).mean(dim=2)  # (B, K)
     return weight * (excess.detach() * squared).sum(dim=1).mean()
+
+
+def return_baseline(returns: torch.Tensor) -> torch.Tensor:
+    """Each head's mean return over the rows whose episode has ended (the others are NaN), (1, K):
+    self-imitation's baseline "mean" (`AgentConfig.self_imitation_baseline`); NaN for a head
+    with no finished row, where nothing is imitated."""
+    return returns.nanmean(dim=0, keepdim=True)
 
 
 def action_penalty_grad(actions: torch.Tensor, batch_size: int, action_dim: int, weight: float) -> torch.Tensor:

@@ -95,7 +95,12 @@ class ReferenceLearner:
         q_own = critic_forward(self.critic, obs, actions)
         a_loss = actor_loss(q_own)
         for i in range(actions.shape[1] if cfg.self_imitation > 0 else 0):  # head by head
-            better = torch.where(torch.isnan(batch.returns[:, i]), 0.0, batch.returns[:, i] - q_own[:, i].detach())
+            if cfg.self_imitation_baseline == "critic":
+                baseline = q_own[:, i].detach()
+            else:  # the mean of the finished rows' returns
+                finished = ~torch.isnan(batch.returns[:, i])
+                baseline = batch.returns[finished, i].sum() / finished.sum()
+            better = torch.where(torch.isnan(batch.returns[:, i]), 0.0, batch.returns[:, i] - baseline)
             distance = (actions[:, i] - batch.action).pow(2).mean(dim=1)
             a_loss = a_loss + cfg.self_imitation * (better.clamp(min=0.0) * distance).mean()
         if cfg.head_imitation > 0:
