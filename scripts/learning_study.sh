@@ -6,8 +6,10 @@
 # resumed (and from then on also evaluated composed).
 #   scripts/learning_study.sh VARIANT TASKS SEED STEPS [EXPERIMENT [FROM]]   e.g. td3hp-n5-clip 18 0 100000
 # FROM (for the variants that change only the agent's losses, "fork" below): a run folder whose
-# checkpoint (networks, optimisers, replay, step) and metrics are copied and continued with this
-# variant's agent, so that the change is measured against FROM's own continuation.
+# checkpoint (networks, optimisers, replay, step) and metrics are copied and continued with FROM's
+# configuration, only the variant's fork fields changed (its other flags are not applied: pick a
+# FROM that ran them) and the autograd learner, which implements those losses; so that the change
+# is measured against FROM's own continuation.
 # The default agent's runs (variant default, or default-SCHEDULE: following that behaviour schedule)
 # go where `iu sweep --experiment EXPERIMENT --precision float32 --out sweeps/default/EXPERIMENT`
 # puts the same runs, sweeps/default/<experiment>/k<tasks>-<schedule>-s<seed>, so either command
@@ -75,7 +77,7 @@ if [ -n "$from" ] && [ ! -f "$out/checkpoint.pt" ]; then
 import json, sys
 source, out, fields = sys.argv[1:]
 config = json.load(open(f"{source}/config.json"))
-config["agent"].update(json.loads(fields))
+config["agent"].update(json.loads(fields), learner="autograd")
 json.dump({**config, "out": out}, open(f"{out}/config.json", "w"), indent=2)
 EOF
   echo "$from" > "$out/started_from"

@@ -62,6 +62,17 @@ def test_returns_across_the_ring_s_wrap_and_after_overwriting():
     assert np.isnan(got[7]).all()
 
 
+def test_an_episode_longer_than_the_ring_fills_the_rows_that_survive():
+    buf = ReplayBuffer(4, OBS, ACT, 2, gamma=GAMMA, returns=True)
+    rewards = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0]
+    _store(buf, rewards, [False] * 6 + [True])  # one 7-step episode into 4 rows: t = 3..6 survive
+    got = _stored_returns(buf)
+    assert sorted(got) == [3, 4, 5, 6]
+    for t, g in enumerate(_returns_by_hand(rewards)):
+        if t >= 3:
+            np.testing.assert_allclose(got[t], [g, 2 * g], rtol=1e-6)
+
+
 def test_add_batch_and_a_reloaded_state_give_the_returns_that_add_gives():
     rng = np.random.default_rng(0)
     n = 57
@@ -205,6 +216,8 @@ def test_the_mean_baseline_imitates_where_the_return_beats_the_batch_s_mean_what
 def test_self_imitation_needs_the_autograd_learner_and_batches_with_returns():
     with pytest.raises(ValueError, match="self_imitation_baseline"):
         agent_config("default", self_imitation=1.0, self_imitation_baseline="median")
+    with pytest.raises(ValueError, match="needs self_imitation > 0"):  # a baseline for a loss that is off
+        agent_config("default", self_imitation_baseline="mean")
     with pytest.raises(ValueError, match="self_imitation"):
         agent_config("default", self_imitation=1.0, learner="fast")
     with pytest.raises(ValueError, match="self_imitation"):
@@ -287,9 +300,13 @@ def test_a_head_moves_towards_another_head_s_action_only_where_its_critic_prefer
         obs = torch.randn(16, OBS, generator=torch.Generator().manual_seed(5))
         before = s.actor(obs).detach()
         for step in range(10):
-            learner.update(Batch(obs, torch.zeros(16, ACT), torch.zeros(16, 2), obs, torch.zeros(16)))
+            draws = torch.Generator().set_state(learner.head_gen.get_state()) if weight else None
+            m = learner.update(Batch(obs, torch.zeros(16, ACT), torch.zeros(16, 2), obs, torch.zeros(16)))
             if step == 0:  # head 1's own layers (its shared layers' inputs differ after this)
                 first_step[weight] = [p[1].detach().clone() for p in (s.actor.w3, s.actor.b3, s.actor.w4, s.actor.b4)]
+                if weight:  # each row pairs one head with the other: head 0 prefers head 1's action, not the reverse
+                    drawn_head_1 = (torch.randint(0, 2, (16,), generator=draws) == 1).float().mean().item()
+                    assert m["head_imitated_share"] == pytest.approx(drawn_head_1)
         after[weight] = s.actor(obs).detach()
     assert torch.equal(after[0.0][:, 0, 1], before[:, 0, 1])  # the critics do not move a_1
     assert (after[1.0][:, 0, 1] - before[:, 0, 1]).min() > 0.02  # head imitation pulls it up to head 1's

@@ -128,7 +128,9 @@ class AutogradLearner(Learner):
                     proposal = actions[torch.arange(B, device=self.device), other]  # (B, A)
                     q_proposal = s.critic(obs, proposal)  # (B, K): Q_i(s_j, mu_k(s_j))
                 a_loss = a_loss + imitation_loss(actions, proposal, q_proposal, q_own, cfg.head_imitation)
-                head_imitated = (q_proposal > q_own.detach()).float().mean()
+                # Over the pairs where head k is another head (its own action is no proposal).
+                other_head = other.unsqueeze(1) != torch.arange(K, device=self.device)
+                head_imitated = ((q_proposal > q_own.detach()) & other_head).sum() / other_head.sum().clamp_min(1)
             if cfg.action_l2 > 0:
                 a_loss = a_loss + action_penalty(actions, obs.shape[0], self.action_dim, cfg.action_l2)
             if cfg.preact_l2 > 0:

@@ -185,7 +185,7 @@ class AgentConfig:
     self_imitation_baseline: str = "critic"
     """What self-imitation's return G_i must beat: "critic" (default), `Q_i(s_j, mu_i(s_j))`,
     the head's critic at its own action (Oh et al.'s V(s)); or "mean", the mean of G_i over the
-    minibatch's finished episodes, a baseline that does not depend on the critic (MARWIL's
+    minibatch's rows whose episode has ended, a baseline that does not depend on the critic (MARWIL's
     advantage with a constant baseline): where a critic overvalues its own head, as a rare
     task's does, the critic baseline imitates almost nothing."""
 
@@ -329,6 +329,9 @@ class AgentConfig:
         for name, allowed in (("learner", LEARNERS), ("head_inputs", HEAD_INPUTS), ("self_imitation_baseline", SELF_IMITATION_BASELINES), ("exploration", EXPLORATIONS), ("preset", tuple(AGENT_PRESETS))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"AgentConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.self_imitation_baseline != "critic" and self.self_imitation == 0:
+            raise ValueError(f"AgentConfig.self_imitation_baseline {self.self_imitation_baseline!r} "
+                             "needs self_imitation > 0 (--self-imitation W)")
         number("obs_norm_clip", 0.0, math.inf, True, True)
         for name in ("target_clip", "twin_critics", "obs_norm"):
             if not isinstance(getattr(self, name), bool):

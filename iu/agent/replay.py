@@ -24,7 +24,7 @@ class Batch(NamedTuple):
     `next_obs` is discounted by gamma^steps; None means one-step transitions."""
     returns: torch.Tensor | None = None
     """(B, K): every task's discounted return from the transition to its episode's end,
-    `sum_{k >= 0} gamma^k r_{j+k}` (no bootstrap: a lower bound where a time limit ended it),
+    `sum_{k >= 0} gamma^k r_{j+k}` (no bootstrap: where a time limit ended it, a lower bound when rewards are non-negative),
     NaN while the episode is unfinished; None unless the replay keeps returns."""
 
     @property
