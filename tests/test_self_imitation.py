@@ -138,7 +138,7 @@ def _batch_with_returns(B, K, seed):
                  returns=returns)
 
 
-def test_the_mean_baseline_is_each_head_s_mean_over_finished_episodes():
+def test_the_mean_baseline_is_each_head_s_mean_over_its_finished_rows():
     returns = torch.tensor([[3.0, 10.0], [float("nan"), 1.0], [5.0, float("nan")]])
     torch.testing.assert_close(return_baseline(returns), torch.tensor([[4.0, 5.5]]))
     assert torch.isnan(return_baseline(torch.full((3, 1), float("nan")))).all()  # nothing finished
@@ -300,7 +300,8 @@ def test_a_head_moves_towards_another_head_s_action_only_where_its_critic_prefer
         obs = torch.randn(16, OBS, generator=torch.Generator().manual_seed(5))
         before = s.actor(obs).detach()
         for step in range(10):
-            draws = torch.Generator().set_state(learner.head_gen.get_state()) if weight else None
+            if weight and step == 0:  # the draws the first update will make
+                draws = torch.Generator().set_state(learner.head_gen.get_state())
             m = learner.update(Batch(obs, torch.zeros(16, ACT), torch.zeros(16, 2), obs, torch.zeros(16)))
             if step == 0:  # head 1's own layers (its shared layers' inputs differ after this)
                 first_step[weight] = [p[1].detach().clone() for p in (s.actor.w3, s.actor.b3, s.actor.w4, s.actor.b4)]
