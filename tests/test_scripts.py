@@ -354,3 +354,98 @@ def test_gpi_critics_start_as_the_tasks_critic_and_fit_the_tasks_value_under_eac
     assert script["main"]([str(no_replay)]) == 2 and "holds no replay" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         script["main"]([str(run_dir), "--holds", "x"])
+
+
+def test_offline_head_starts_from_the_run_s_head_and_learns_from_its_replay(tmp_path: Path, capsys) -> None:
+    """`--init run` gives the one-head learner the run's head for the task (its actions and its
+    critic's values, through the same input mask); `--whole-observation` drops the mask; --set
+    parses AgentConfig fields by their type and refuses others; the script trains, evaluates
+    and writes its table; a run without a replay is a clear error."""
+    import torch
+
+    from iu.agent import AgentConfig
+    from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from iu.agent.replay import ReplayBuffer
+    from iu.experiments.run import load_run
+    from iu.experiments.train import TrainConfig, train
+
+    run_dir = train(TrainConfig(experiment="fig5-left", tasks=7, steps=400, eval_every=400, eval_episodes=1,
+                                eval_episodes_intentional=1, threads=1, out=str(tmp_path / "k7-fixed-s0"),
+                                agent=AgentConfig(warmup=100, replay_size=1000, head_inputs="task")), progress=False)
+    script = runpy.run_path(str(SCRIPTS / "offline_head.py"))
+    run = load_run(run_dir)
+    task = run.head_index("near(red, pad)")
+    stored = ReplayBuffer.stored_transitions(load_checkpoint(run_dir / CHECKPOINT_NAME)["replay"])
+    obs = run.learner._obs(stored["obs"][:50])
+    action = torch.rand(50, 2) * 2 - 1
+    learner = script["one_head_learner"](run, task, {"behaviour_cloning": 2.5}, "run", 0)
+    assert learner.config.behaviour_cloning == 2.5 and learner.num_heads == 1
+    with torch.no_grad():
+        np.testing.assert_allclose(learner.state.actor(obs)[:, 0].numpy(),
+                                   run.learner.state.actor(obs)[:, task].numpy(), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(learner.state.critic(obs, action)[:, 0].numpy(),
+                                   run.learner.state.critic(obs, action)[:, task].numpy(), rtol=1e-5, atol=1e-5)
+    assert learner.state.actor.input_masks[0].tolist() == run.learner.state.actor.input_masks[task].tolist()
+    gather = run.intentional_index  # its actor started as near(red, pad)'s head: the same actions
+    started = script["one_head_learner"](run, gather, {}, "run", 0, actor_from=task)
+    assert started.state.actor.input_masks[0].tolist() == run.learner.state.actor.input_masks[gather].tolist()
+    with torch.no_grad():
+        np.testing.assert_allclose(started.state.actor(obs)[:, 0].numpy(),
+                                   run.learner.state.actor(obs)[:, task].numpy(), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(started.state.critic(obs, action)[:, 0].numpy(),
+                                   run.learner.state.critic(obs, action)[:, gather].numpy(), rtol=1e-5, atol=1e-5)
+    with pytest.raises(ValueError, match="--init run"):
+        script["one_head_learner"](run, gather, {}, "fresh", 0, actor_from=task)
+    whole = script["one_head_learner"](run, task, {}, "fresh", 0, masked=False)
+    assert whole.state.actor.input_masks is None and whole.config.head_inputs == "all"
+    assert script["parse_sets"](["twin_critics=true", "target_noise=0.2", "actor_delay=2"]) == \
+        {"twin_critics": True, "target_noise": 0.2, "actor_delay": 2}
+    for bad in ("nonsense=1", "twin_critics=maybe", "tau"):
+        with pytest.raises(ValueError, match="--set"):
+            script["parse_sets"]([bad])
+    out = tmp_path / "offline.md"
+    assert script["main"]([str(run_dir), "--task", "near(red, pad)", "--updates", "4", "--eval-every", "2",
+                           "--episodes", "1", "--set", "behaviour_cloning=2.5", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| 2 |" in printed and "| 4 |" in printed and "behaviour_cloning=2.5" in printed
+    assert out.read_text() == printed
+    # Composed steps added first: 200 more transitions in the replay (400 stored before, capacity 1000).
+    assert script["main"]([str(run_dir), "--updates", "2", "--eval-every", "2", "--episodes", "1",
+                           "--add-composed", "200", "--all-heads", "--set", "bootstrap=best-head"]) == 0
+    printed = capsys.readouterr().out
+    assert "(600 transitions" in printed and "200 steps (1 episodes)" in printed and "every head of the run" in printed
+    assert script["main"]([str(run_dir), "--set", "bogus=1"]) == 2 and "AgentConfig field" in capsys.readouterr().err
+    no_replay = train(TrainConfig(experiment="fig5-left", tasks=7, steps=200, eval_every=200, eval_episodes=1,
+                                  eval_episodes_intentional=1, threads=1, out=str(tmp_path / "no-replay"),
+                                  save_replay=False, agent=AgentConfig(warmup=100, replay_size=1000)), progress=False)
+    assert script["main"]([str(no_replay)]) == 2 and "holds no replay" in capsys.readouterr().err
+
+
+def test_clone_scripted_labels_the_visited_states_with_the_pusher_s_action(tmp_path: Path, capsys) -> None:
+    """The labels are the scripted pusher's noise-free actions at the states it visited (the first
+    one of an episode recomputed from its reset scene); the script fits, evaluates and writes its
+    table with the pusher's own level."""
+    from iu.agent import AgentConfig
+    from iu.experiments.run import load_run
+    from iu.experiments.train import TrainConfig, train
+    from iu.playroom.scripted import ScriptedPusher
+
+    run_dir = train(TrainConfig(experiment="fig5-left", tasks=7, steps=200, eval_every=200, eval_episodes=1,
+                                eval_episodes_intentional=1, threads=1, out=str(tmp_path / "k7-fixed-s0"),
+                                agent=AgentConfig(warmup=100, replay_size=1000, head_inputs="task")), progress=False)
+    script = runpy.run_path(str(SCRIPTS / "clone_scripted.py"))
+    run = load_run(run_dir)
+    obs, labels = script["scripted_data"](run, run.intentional_index, 250, seed=3, progress=False)
+    assert obs.shape == (250, run.learner.obs_dim) and labels.shape == (250, 2)
+    env = run.make_env()
+    first, _ = env.reset(seed=int(np.random.SeedSequence([3, 0]).generate_state(1)[0]))
+    np.testing.assert_allclose(obs[0], first)
+    np.testing.assert_allclose(labels[0], ScriptedPusher("gather_to_pad", env.config).act(env.positions()))
+    assert np.abs(labels).max() <= 1.0 and len(np.unique(labels[:, 0])) > 10
+    out = tmp_path / "clone.md"
+    assert script["main"]([str(run_dir), "--steps", "200", "--updates", "4", "--eval-every", "2", "--episodes", "1",
+                           "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "| 2 |" in printed and "| 4 |" in printed and "the scripted pusher itself" in printed
+    assert out.read_text() == printed
+    assert script["main"]([str(run_dir), "--task", "near(red, nowhere)"]) == 2

@@ -15,7 +15,8 @@ import torch
 
 from iu.agent.config import AgentConfig
 from iu.agent.learner import Learner, _adam, critic_adam_groups, network_state
-from iu.agent.losses import action_penalty, actor_loss, imitation_loss, return_baseline, td_loss, td_target
+from iu.agent.losses import (action_penalty, actor_loss, bc_actor_loss, imitation_loss, return_baseline, td_loss,
+                             td_target)
 from iu.agent.networks import Critic
 from iu.agent.replay import Batch
 
@@ -87,9 +88,14 @@ class AutogradLearner(Learner):
                 noise = torch.randn(next_action.shape, generator=self.noise_gen, device=self.device)
                 noise = noise.mul_(cfg.target_noise).clamp_(-cfg.target_noise_clip, cfg.target_noise_clip)
                 next_action = (next_action + noise).clamp_(-1.0, 1.0)
-            next_q = critics[0][1](next_obs, next_action)
-            for _, target, _ in critics[1:]:  # clipped double Q: the smaller target per head
-                next_q = torch.minimum(next_q, target(next_obs, next_action))
+            next_q = None
+            for _, target, _ in critics:  # clipped double Q: the smaller target per head
+                if cfg.bootstrap == "best-head":  # max_j Q'_i(s', mu'_j(s')): (B, K_i, K_j), then max over j
+                    q_next = torch.stack([target(next_obs, next_action[:, j]) for j in range(next_action.shape[1])],
+                                         dim=2).amax(dim=2)
+                else:
+                    q_next = target(next_obs, next_action)
+                next_q = q_next if next_q is None else torch.minimum(next_q, q_next)
             y = td_target(rewards, next_q, 1.0 - terminal, cfg.gamma, batch.steps, self.target_bounds)
 
         # Critic step(s) (eq. 2-3): every head at the same replayed action, towards the same y.
@@ -112,7 +118,8 @@ class AutogradLearner(Learner):
             else:
                 actions = s.actor(obs)
             q_own = s.critic(obs, actions)
-            a_loss = actor_loss(q_own)
+            a_loss = (bc_actor_loss(q_own, actions, action, cfg.behaviour_cloning) if cfg.behaviour_cloning > 0
+                      else actor_loss(q_own))
             if cfg.self_imitation > 0:
                 if batch.returns is None:
                     raise ValueError("self_imitation needs batches with episode returns "

@@ -11,6 +11,7 @@ PRECISIONS = ("auto", "float32", "bfloat16")
 LEARNERS = ("auto", "fast", "autograd")
 HEAD_INPUTS = ("all", "task")
 SELF_IMITATION_BASELINES = ("critic", "mean")
+BOOTSTRAPS = ("own", "best-head")
 EXPLORATIONS = ("ou", "gaussian")
 AUTO_BFLOAT16_MIN_HEADS = 6
 """"auto" runs bfloat16 from this many heads on a CPU with bf16 matmul instructions. Measured on
@@ -189,6 +190,23 @@ class AgentConfig:
     advantage with a constant baseline): where a critic overvalues its own head, as a rare
     task's does, the critic baseline imitates almost nothing."""
 
+    bootstrap: str = "own"
+    """The action each head's TD target bootstraps from at the next state: "own" (default, eq.
+    2), its own target actor's, `Q'_i(s', mu'_i(s'))`; or "best-head", the best of every head's
+    target action by its own target critic, `max_j Q'_i(s', mu'_j(s'))` (Q-learning over the
+    heads' actions, the step of generalised policy improvement, Barreto et al. 2017): a head whose
+    actor has not learned its task is valued as the best chain of the other heads' actions that
+    its critic knows, not as its own actor, which its critic overvalues. K target-critic passes
+    per update instead of one; needs the autograd learner."""
+
+    behaviour_cloning: float = 0.0
+    """TD3+BC's alpha (Fujimoto and Gu 2021; they use 2.5): every head's actor loss becomes
+    `sum_i [-(alpha / mean_j |Q_i(s_j, mu_i(s_j))|) (1/B) sum_j Q_i(s_j, mu_i(s_j)) + (1/B) sum_j
+    (1/A) ||mu_i(s_j) - a_j||^2]`, eq. 4 normalised per head and a pull towards the replayed
+    action a_j: the actor stays where the replay has data, so its critic is read where it was
+    fitted instead of where it errs upward. 0 (default) is the paper's actor loss; > 0 needs the
+    autograd learner."""
+
     head_imitation: float = 0.0
     """Weight of imitation between heads: for each replayed state s_j, a head k drawn uniformly,
     and every head i pulled towards head k's greedy action where head i's critic values it above
@@ -279,6 +297,10 @@ class AgentConfig:
             gaps.append("self_imitation")
         if self.head_imitation > 0:
             gaps.append("head_imitation")
+        if self.behaviour_cloning > 0:
+            gaps.append("behaviour_cloning")
+        if self.bootstrap != "own":
+            gaps.append("bootstrap")
         return gaps
 
     def __post_init__(self) -> None:
@@ -317,6 +339,7 @@ class AgentConfig:
         number("action_l2", 0.0, math.inf, False, True)
         number("preact_l2", 0.0, math.inf, False, True)
         number("self_imitation", 0.0, math.inf, False, True)
+        number("behaviour_cloning", 0.0, math.inf, False, True)
         number("head_imitation", 0.0, math.inf, False, True)
         number("rare_share", 0.0, 1.0, True, False)
         number("target_noise", 0.0, math.inf, False, True)
@@ -326,7 +349,7 @@ class AgentConfig:
         if self.reward_min > self.reward_max:
             raise ValueError(f"AgentConfig.reward_min ({self.reward_min}) must not exceed "
                              f"reward_max ({self.reward_max})")
-        for name, allowed in (("learner", LEARNERS), ("head_inputs", HEAD_INPUTS), ("self_imitation_baseline", SELF_IMITATION_BASELINES), ("exploration", EXPLORATIONS), ("preset", tuple(AGENT_PRESETS))):
+        for name, allowed in (("learner", LEARNERS), ("head_inputs", HEAD_INPUTS), ("self_imitation_baseline", SELF_IMITATION_BASELINES), ("bootstrap", BOOTSTRAPS), ("exploration", EXPLORATIONS), ("preset", tuple(AGENT_PRESETS))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"AgentConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
         if self.self_imitation_baseline != "critic" and self.self_imitation == 0:

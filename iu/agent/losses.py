@@ -82,6 +82,18 @@ def action_penalty(actions: torch.Tensor, batch_size: int, action_dim: int, weig
     return actions.pow(2).sum() * (weight / (batch_size * action_dim))
 
 
+def bc_actor_loss(q_at_own_actions: torch.Tensor, actions: torch.Tensor, replayed_action: torch.Tensor,
+                  alpha: float) -> torch.Tensor:
+    """TD3+BC's actor loss (Fujimoto and Gu 2021, eq. 3) per head, summed over the heads:
+    `sum_i [-lambda_i (1/B) sum_j Q_i(s_j, mu_i(s_j)) + (1/B) sum_j (1/A) ||mu_i(s_j) - a_j||^2]`
+    with `lambda_i = alpha / ((1/B) sum_j |Q_i(s_j, mu_i(s_j))|)` (no gradient flows through it),
+    in place of eq. 4's. `q_at_own_actions` (B, K); `actions` (B, K, A), every head's action;
+    `replayed_action` (B, A)."""
+    lam = alpha / q_at_own_actions.detach().abs().mean(dim=0).clamp_min(1e-6)  # (K,)
+    squared = (actions - replayed_action.detach().unsqueeze(1)).pow(2).mean(dim=2)  # (B, K)
+    return (squared - lam * q_at_own_actions).sum(dim=1).mean()
+
+
 def imitation_loss(actions: torch.Tensor, target_action: torch.Tensor, target_value: torch.Tensor,
                    q_at_own_actions: torch.Tensor, weight: float) -> torch.Tensor:
     """`weight (1/B) sum_j sum_i (V_j^i - Q_i(s_j, mu_i(s_j)))_+ (1/A) ||mu_i(s_j) - a_j||^2`, added

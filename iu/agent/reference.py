@@ -63,7 +63,7 @@ class ReferenceLearner:
     """The update of `iu.agent.learner.Learner`, written the plain way: per-head loops, default
     (per-parameter) Adam, the actor loss backpropagated into everything (the critic's gradients
     are discarded by its next `zero_grad`), a per-parameter soft update loop. n-step batches,
-    clipped targets, self-imitation and head imitation as `AgentConfig` says; not the autograd learner's TD3 options."""
+    clipped targets, self-imitation, head imitation and behaviour cloning as `AgentConfig` says; not the autograd learner's TD3 options."""
 
     def __init__(self, config: AgentConfig, actor: Actor, critic: Critic):
         self.config = config
@@ -94,6 +94,11 @@ class ReferenceLearner:
         actions = torch.tanh(u)
         q_own = critic_forward(self.critic, obs, actions)
         a_loss = actor_loss(q_own)
+        if cfg.behaviour_cloning > 0:  # TD3+BC, head by head
+            a_loss = 0.0
+            for i in range(actions.shape[1]):
+                lam = cfg.behaviour_cloning / q_own[:, i].detach().abs().mean()
+                a_loss = a_loss - lam * q_own[:, i].mean() + (actions[:, i] - batch.action).pow(2).mean()
         for i in range(actions.shape[1] if cfg.self_imitation > 0 else 0):  # head by head
             if cfg.self_imitation_baseline == "critic":
                 baseline = q_own[:, i].detach()
