@@ -13,7 +13,9 @@ input mask for the task and its frozen observation statistics, as `scripts/offli
 builds it) by mean squared error, the run's batch size and actor learning rate. Every
 `--eval-every` updates it plays the task's test episodes (those of `iu eval`, greedy). No critic,
 no reward: a test reward near the pusher's says the actor can hold the task, and a failure of the
-RL update to find it is the critic's or the data's. Reads the run only; writes nothing but `--out`.
+RL update to find it is the critic's or the data's. It then reports how the run's own critic for
+the task values the fitted actor's actions against the run's actor's at replayed states where
+the task is not rewarded. Reads the run only; writes nothing but `--out`.
 """
 
 from __future__ import annotations
@@ -56,7 +58,7 @@ def scripted_data(run, task: int, steps: int, seed: int = 0, progress: bool = Tr
 
 
 def measure(run_dir: Path, task: str | None, steps: int, updates: int, eval_every: int, episodes: int,
-            seed: int = 0, eval_seed: int = 12345, progress: bool = True) -> dict:
+            seed: int = 0, eval_seed: int = 12345, progress: bool = True, save: Path | None = None) -> dict:
     import torch
     from tqdm import tqdm
 
@@ -68,7 +70,7 @@ def measure(run_dir: Path, task: str | None, steps: int, updates: int, eval_ever
     offline = runpy.run_path(str(Path(__file__).with_name("offline_head.py")))
     run = load_run(run_dir)
     head = run.intentional_index if task is None else run.head_index(task)
-    learner = offline["one_head_learner"](run, head, {}, "fresh", seed)
+    learner = offline["offline_learner"](run, head, {}, "fresh", seed)
     obs, labels = scripted_data(run, head, steps, seed, progress)
     x, y = learner._obs(obs), torch.from_numpy(labels)
     actor, K = learner.state.actor, run.learner.num_heads
@@ -100,10 +102,38 @@ def measure(run_dir: Path, task: str | None, steps: int, updates: int, eval_ever
         if n % eval_every == 0 or n == updates:
             evaluate(n)
             bar.set_postfix_str(f"test reward {rows[-1]['reward']:.3f}")
+    if save:
+        torch.save(actor.state_dict(), save)
     from iu.experiments.scripted import scripted_level
 
     level = scripted_level(run.config.experiment, run.task_names[head], episodes, seed=eval_seed)
-    return {"name": run.task_names[head], "rows": rows, "steps": len(x), "scripted": level.reward}
+    return {"name": run.task_names[head], "rows": rows, "steps": len(x), "scripted": level.reward,
+            "values": critic_values(run, head, actor, learner)}
+
+
+def critic_values(run, head: int, actor, learner, states: int = 2000) -> dict | None:
+    """The run's critic for the task at replayed states where the task is not rewarded: its mean
+    value of the fitted actor's actions, of the run's own actor's, and of the replayed actions;
+    None without a replay in the checkpoint."""
+    import torch
+
+    from iu.agent.replay import ReplayBuffer
+    from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
+
+    state = load_checkpoint(run.path / CHECKPOINT_NAME).get("replay")
+    if not state or not int(state["size"]):
+        return None
+    stored = ReplayBuffer.stored_transitions(state)
+    rows = np.flatnonzero(stored["rewards"][:, head] <= 0)
+    rows = rows[np.random.default_rng(0).integers(len(rows), size=min(states, len(rows)))]
+    x = learner._obs(stored["obs"][rows])
+    critic = run.learner.state.critic
+    with torch.no_grad():
+        fitted = critic(x, actor(x)[:, 0])[:, head]
+        own = critic(x, run.learner.state.actor(x)[:, head])[:, head]
+        replayed = critic(x, torch.from_numpy(stored["action"][rows]))[:, head]
+    return {"fitted": float(fitted.mean()), "own": float(own.mean()), "replayed": float(replayed.mean()),
+            "fitted_above_own": float((fitted > own).float().mean()), "states": len(rows)}
 
 
 def table(run_dir: Path, m: dict, episodes: int) -> str:
@@ -113,6 +143,12 @@ def table(run_dir: Path, m: dict, episodes: int) -> str:
              "| updates | test reward | ends rewarded | regression loss |", "|---:|---:|---:|---:|"]
     for r in m["rows"]:
         lines.append(f"| {r['updates']} | {r['reward']:.3f} | {r['success']:.2f} | {r['loss']:.4f} |")
+    v = m["values"]
+    if v:
+        lines += ["", f"The run's {m['name']} critic at {v['states']} replayed states where the task is not rewarded: "
+                  f"{v['fitted']:.1f} for the fitted actor's actions, {v['own']:.1f} for the run's own actor's, "
+                  f"{v['replayed']:.1f} for the replayed actions; the fitted actor's valued above the run's at "
+                  f"{100 * v['fitted_above_own']:.0f}% of them."]
     return "\n".join(lines) + "\n"
 
 
@@ -125,6 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--eval-every", type=int, default=10_000, help="updates between test evaluations (default 10000)")
     p.add_argument("--episodes", type=int, default=50, help="test episodes per evaluation (default 50)")
     p.add_argument("--seed", type=int, default=0, help="seed of the data, the actor and its batches (default 0)")
+    p.add_argument("--save", type=Path, help="write the fitted actor's state_dict here (offline_head.py --actor-state)")
     p.add_argument("--out", type=Path, help="also write the table to this file")
     args = p.parse_args(argv)
     if min(args.steps, args.updates, args.eval_every, args.episodes) < 1:
@@ -132,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
     from iu.experiments.files import print_table
 
     try:
-        m = measure(args.run, args.task, args.steps, args.updates, args.eval_every, args.episodes, seed=args.seed)
+        m = measure(args.run, args.task, args.steps, args.updates, args.eval_every, args.episodes, seed=args.seed,
+                    save=args.save)
     except (ValueError, FileNotFoundError) as e:
         print(f"clone_scripted: {e}", file=sys.stderr)
         return 2

@@ -99,6 +99,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="also write the table to this file")
     p.add_argument("--plot", type=Path, help="also draw the learning curves into this PNG (and a PDF beside it)")
     args = p.parse_args(argv)
+    missing = [str(r) for r in args.runs if not r.exists()]
+    if missing:  # a folder without config.json is skipped (a glob's plots/), one that is not there is a typo
+        print(f"learning_table: no such run folder: {', '.join(missing)}", file=sys.stderr)
+        return 2
     try:
         runs = [load(r) for r in args.runs if (r / "config.json").is_file()]
     except (OSError, ValueError) as exc:

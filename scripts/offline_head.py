@@ -9,12 +9,17 @@ turns it into an actor?
 
 A one-head autograd learner with the run's agent configuration, without its imitation losses
 (self-imitation, head imitation: the offline update is the TD3/DDPG one unless `--set` turns
-them on) and with `--set FIELD=VALUE` for any `AgentConfig` field, reads the task's objects as the run's head does (its input mask and
+them on) and with `--set FIELD=VALUE` for any `AgentConfig` field, reads the task's objects as
+the run's head does (its input mask, or the whole observation with `--whole-observation`, and
 the run's frozen observation statistics) and is trained on the checkpoint's replay, the task's
 reward column only, for `--updates` updates of the run's batch size; every `--eval-every`
 updates it plays the task's test episodes (those of `iu eval`, greedy). `--init fresh` (default)
-starts its actor and critic from scratch, `--init run` from the run's own head for the task. No
-environment step adds to the replay: every difference between two updates is the update's.
+starts its actor and critic from scratch, `--init run` from the run's own head for the task
+(its actor from another task's head with `--actor-from`, or from a saved one-head actor with
+`--actor-state`, e.g. `scripts/clone_scripted.py --save`'s). `--all-heads` learns every head of
+the run together on every task's reward instead. No environment step adds to the replay, but
+for `--add-composed STEPS`, played before training by the run's heads composed for the task by
+its critic among the other heads: every difference between two updates is the update's.
 Reads the checkpoint only; writes nothing but `--out`.
 """
 
@@ -50,7 +55,7 @@ def parse_sets(pairs: list[str]) -> dict:
     return out
 
 
-def one_head_learner(run, task: int, overrides: dict, init: str, seed: int, masked: bool = True,
+def offline_learner(run, task: int, overrides: dict, init: str, seed: int, masked: bool = True,
                      actor_from: int | None = None, all_heads: bool = False):
     """An autograd learner of one head for `task`, with the run's configuration but for
     `overrides`, masked as the run's head is (with `masked`; else reading the whole observation)
@@ -139,7 +144,8 @@ def add_composed(run, replay, task: int, steps: int, hold: int = 10, seed: int =
 
 def measure(run_dir: Path, task: str | None, overrides: dict, init: str, updates: int, eval_every: int,
             episodes: int, seed: int = 0, eval_seed: int = 12345, progress: bool = True, masked: bool = True,
-            composed_steps: int = 0, actor_from: str | None = None, all_heads: bool = False) -> dict:
+            composed_steps: int = 0, actor_from: str | None = None, all_heads: bool = False,
+            actor_state: Path | None = None) -> dict:
     import torch
     from tqdm import tqdm
 
@@ -155,8 +161,14 @@ def measure(run_dir: Path, task: str | None, overrides: dict, init: str, updates
     replay_state = load_checkpoint(run_dir / CHECKPOINT_NAME).get("replay")
     if not replay_state or not int(replay_state["size"]):
         raise ValueError(f"{run_dir}: its checkpoint holds no replay (trained with save_replay off?)")
-    learner = one_head_learner(run, head, overrides, init, seed, masked,
+    learner = offline_learner(run, head, overrides, init, seed, masked,
                                None if actor_from is None else run.head_index(actor_from), all_heads)
+    if actor_state is not None:  # e.g. scripts/clone_scripted.py --save: a one-head actor of this shape
+        if all_heads:
+            raise ValueError("--actor-state is one head's actor; it does not go with --all-heads")
+        state = torch.load(actor_state, map_location="cpu", weights_only=True)
+        for net in (learner.state.actor, learner.state.target_actor):
+            net.load_state_dict(state)
     col = head if all_heads else 0  # the task's head in the learner
     cfg, K = learner.config, run.learner.num_heads
     replay = ReplayBuffer(cfg.replay_size, learner.obs_dim, learner.action_dim, K, seed=seed,
@@ -205,7 +217,8 @@ def measure(run_dir: Path, task: str | None, overrides: dict, init: str, updates
             bar.set_postfix_str(f"test reward {rows[-1]['reward']:.3f}")
     return {"names": run.task_names, "head": head, "step": run.step, "rows": rows,
             "rewarded_share": float(rewarded.mean()), "size": len(rewarded), "masked": masked, "added": added,
-            "actor_from": actor_from, "all_heads": all_heads}
+            "actor_from": actor_from, "all_heads": all_heads,
+            "actor_state": None if actor_state is None else str(actor_state)}
 
 
 def table(run_dir: Path, m: dict, overrides: dict, init: str, episodes: int) -> str:
@@ -214,6 +227,8 @@ def table(run_dir: Path, m: dict, overrides: dict, init: str, episodes: int) -> 
     sets = ", ".join(f"{k}={v}" for k, v in overrides.items()) or "none"
     if m.get("actor_from"):
         init = f"{init}, its actor from the run's {m['actor_from']} head"
+    if m.get("actor_state"):
+        init = f"{init}, its actor loaded from {m['actor_state']}"
     heads = (f"every head of the run, trained on every task's reward (the table: {name}'s head), init {init}"
              if m.get("all_heads") else f"one head, init {init}")
     lines = [f"{name} learned offline from the replay of {run_dir} at step {m['step']:,} ({m['size']:,} transitions, "
@@ -243,6 +258,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="start from scratch (default) or from the run's head for the task")
     p.add_argument("--actor-from", metavar="TASK",
                    help="with --init run, start the actor as the run's head for TASK instead (the critic stays the task's)")
+    p.add_argument("--actor-state", type=Path, metavar="FILE",
+                   help="start the head's actor (and target actor) from this state_dict, e.g. clone_scripted.py --save's")
     p.add_argument("--all-heads", action="store_true",
                    help="learn every head of the run together (on every task's reward), not the task's alone")
     p.add_argument("--whole-observation", action="store_true",
@@ -264,7 +281,7 @@ def main(argv: list[str] | None = None) -> int:
         overrides = parse_sets(args.set)
         m = measure(args.run, args.task, overrides, args.init, args.updates, args.eval_every, args.episodes,
                     seed=args.seed, masked=not args.whole_observation, composed_steps=args.add_composed, actor_from=args.actor_from,
-                    all_heads=args.all_heads)
+                    all_heads=args.all_heads, actor_state=args.actor_state)
     except (ValueError, FileNotFoundError) as e:
         print(f"offline_head: {e}", file=sys.stderr)
         return 2

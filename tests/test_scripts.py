@@ -87,6 +87,12 @@ def test_learning_table_averages_the_last_three_evaluations_over_seeds(tmp_path:
     (tmp_path / "oddly" / "metrics.jsonl").write_text("")
     assert table([str(tmp_path / "oddly"), "--scripted", "1"]) == 2
     assert "<variant>-k<tasks>-s<seed>" in capsys.readouterr().err
+    # A folder without config.json is skipped (a glob's plots/); one that is not there is an error.
+    (tmp_path / "plots").mkdir()
+    assert table([str(a), str(tmp_path / "plots"), "--scripted", "0.5"]) == 0
+    capsys.readouterr()
+    assert table([str(a), str(tmp_path / "mine-k2-s2"), "--scripted", "0.5"]) == 2
+    assert "no such run folder" in capsys.readouterr().err
 
 
 def test_learning_table_names_a_sweep_run_by_the_preset_its_values_are(tmp_path: Path) -> None:
@@ -378,7 +384,7 @@ def test_offline_head_starts_from_the_run_s_head_and_learns_from_its_replay(tmp_
     stored = ReplayBuffer.stored_transitions(load_checkpoint(run_dir / CHECKPOINT_NAME)["replay"])
     obs = run.learner._obs(stored["obs"][:50])
     action = torch.rand(50, 2) * 2 - 1
-    learner = script["one_head_learner"](run, task, {"behaviour_cloning": 2.5}, "run", 0)
+    learner = script["offline_learner"](run, task, {"behaviour_cloning": 2.5}, "run", 0)
     assert learner.config.behaviour_cloning == 2.5 and learner.num_heads == 1
     with torch.no_grad():
         np.testing.assert_allclose(learner.state.actor(obs)[:, 0].numpy(),
@@ -387,7 +393,7 @@ def test_offline_head_starts_from_the_run_s_head_and_learns_from_its_replay(tmp_
                                    run.learner.state.critic(obs, action)[:, task].numpy(), rtol=1e-5, atol=1e-5)
     assert learner.state.actor.input_masks[0].tolist() == run.learner.state.actor.input_masks[task].tolist()
     gather = run.intentional_index  # its actor started as near(red, pad)'s head: the same actions
-    started = script["one_head_learner"](run, gather, {}, "run", 0, actor_from=task)
+    started = script["offline_learner"](run, gather, {}, "run", 0, actor_from=task)
     assert started.state.actor.input_masks[0].tolist() == run.learner.state.actor.input_masks[gather].tolist()
     with torch.no_grad():
         np.testing.assert_allclose(started.state.actor(obs)[:, 0].numpy(),
@@ -395,8 +401,8 @@ def test_offline_head_starts_from_the_run_s_head_and_learns_from_its_replay(tmp_
         np.testing.assert_allclose(started.state.critic(obs, action)[:, 0].numpy(),
                                    run.learner.state.critic(obs, action)[:, gather].numpy(), rtol=1e-5, atol=1e-5)
     with pytest.raises(ValueError, match="--init run"):
-        script["one_head_learner"](run, gather, {}, "fresh", 0, actor_from=task)
-    whole = script["one_head_learner"](run, task, {}, "fresh", 0, masked=False)
+        script["offline_learner"](run, gather, {}, "fresh", 0, actor_from=task)
+    whole = script["offline_learner"](run, task, {}, "fresh", 0, masked=False)
     assert whole.state.actor.input_masks is None and whole.config.head_inputs == "all"
     assert script["parse_sets"](["twin_critics=true", "target_noise=0.2", "actor_delay=2"]) == \
         {"twin_critics": True, "target_noise": 0.2, "actor_delay": 2}
@@ -447,5 +453,14 @@ def test_clone_scripted_labels_the_visited_states_with_the_pusher_s_action(tmp_p
                            "--out", str(out)]) == 0
     printed = capsys.readouterr().out
     assert "| 2 |" in printed and "| 4 |" in printed and "the scripted pusher itself" in printed
+    assert "for the fitted actor's actions" in printed
+    saved = tmp_path / "clone.pt"  # the fitted actor, started from by offline_head.py
+    assert script["main"]([str(run_dir), "--steps", "200", "--updates", "2", "--eval-every", "2", "--episodes", "1",
+                           "--save", str(saved)]) == 0
+    capsys.readouterr()
+    offline = runpy.run_path(str(SCRIPTS / "offline_head.py"))
+    assert offline["main"]([str(run_dir), "--init", "run", "--actor-state", str(saved), "--updates", "2",
+                            "--eval-every", "2", "--episodes", "1"]) == 0
+    assert f"its actor loaded from {saved}" in capsys.readouterr().out
     assert out.read_text() == printed
     assert script["main"]([str(run_dir), "--task", "near(red, nowhere)"]) == 2
