@@ -106,7 +106,8 @@ def measure(run_dir: Path, task: str | None, steps: int, updates: int, eval_ever
         torch.save(actor.state_dict(), save)
     from iu.experiments.scripted import scripted_level
 
-    level = scripted_level(run.config.experiment, run.task_names[head], episodes, seed=eval_seed)
+    level = scripted_level(run.config.experiment, run.task_names[head], episodes, seed=eval_seed,
+                           scale=run.config.scale)
     return {"name": run.task_names[head], "rows": rows, "steps": len(x), "scripted": level.reward,
             "values": critic_values(run, head, actor, learner)}
 
@@ -114,7 +115,7 @@ def measure(run_dir: Path, task: str | None, steps: int, updates: int, eval_ever
 def critic_values(run, head: int, actor, learner, states: int = 2000) -> dict | None:
     """The run's critic for the task at replayed states where the task is not rewarded: its mean
     value of the fitted actor's actions, of the run's own actor's, and of the replayed actions;
-    None without a replay in the checkpoint."""
+    None without a replay in the checkpoint or without such states."""
     import torch
 
     from iu.agent.replay import ReplayBuffer
@@ -125,6 +126,8 @@ def critic_values(run, head: int, actor, learner, states: int = 2000) -> dict | 
         return None
     stored = ReplayBuffer.stored_transitions(state)
     rows = np.flatnonzero(stored["rewards"][:, head] <= 0)
+    if not len(rows):
+        return None
     rows = rows[np.random.default_rng(0).integers(len(rows), size=min(states, len(rows)))]
     x = learner._obs(stored["obs"][rows])
     critic = run.learner.state.critic

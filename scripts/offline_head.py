@@ -49,7 +49,10 @@ def parse_sets(pairs: list[str]) -> dict:
                 raise ValueError(f"--set {name} takes true or false, got {value!r}")
             out[name] = value.lower() == "true"
         elif isinstance(default, (int, float, str)):
-            out[name] = type(default)(value)
+            try:
+                out[name] = type(default)(value)
+            except ValueError:
+                raise ValueError(f"--set {name} takes a {type(default).__name__}, got {value!r}") from None
         else:
             raise ValueError(f"--set cannot set {name}")
     return out
@@ -84,6 +87,8 @@ def offline_learner(run, task: int, overrides: dict, init: str, seed: int, maske
                              (s.target_critic, r.target_critic)):
                 net.load_state_dict(src.state_dict())
         return learner
+    if cfg.bootstrap != "own" or cfg.head_imitation > 0:
+        raise ValueError("bootstrap and head_imitation choose among the heads: they need --all-heads")
     learner = AutogradLearner(cfg, base.obs_dim, base.action_dim, 1, seed=seed,
                               input_masks=None if masks is None else masks[task:task + 1])
     learner.obs_norm = base.obs_norm  # frozen: nothing calls observe()
@@ -167,8 +172,11 @@ def measure(run_dir: Path, task: str | None, overrides: dict, init: str, updates
         if all_heads:
             raise ValueError("--actor-state is one head's actor; it does not go with --all-heads")
         state = torch.load(actor_state, map_location="cpu", weights_only=True)
-        for net in (learner.state.actor, learner.state.target_actor):
-            net.load_state_dict(state)
+        try:
+            for net in (learner.state.actor, learner.state.target_actor):
+                net.load_state_dict(state)
+        except RuntimeError as e:
+            raise ValueError(f"{actor_state} is not a one-head actor of this run's shape: {e}") from None
     col = head if all_heads else 0  # the task's head in the learner
     cfg, K = learner.config, run.learner.num_heads
     replay = ReplayBuffer(cfg.replay_size, learner.obs_dim, learner.action_dim, K, seed=seed,
@@ -218,7 +226,9 @@ def measure(run_dir: Path, task: str | None, overrides: dict, init: str, updates
     return {"names": run.task_names, "head": head, "step": run.step, "rows": rows,
             "rewarded_share": float(rewarded.mean()), "size": len(rewarded), "masked": masked, "added": added,
             "actor_from": actor_from, "all_heads": all_heads,
-            "actor_state": None if actor_state is None else str(actor_state)}
+            "actor_state": None if actor_state is None else str(actor_state),
+            "imitation": cfg.self_imitation > 0 or cfg.head_imitation > 0,
+            "fresh_critic2": cfg.twin_critics and init == "run"}
 
 
 def table(run_dir: Path, m: dict, overrides: dict, init: str, episodes: int) -> str:
@@ -229,11 +239,13 @@ def table(run_dir: Path, m: dict, overrides: dict, init: str, episodes: int) -> 
         init = f"{init}, its actor from the run's {m['actor_from']} head"
     if m.get("actor_state"):
         init = f"{init}, its actor loaded from {m['actor_state']}"
+    if m.get("fresh_critic2"):
+        init = f"{init}, its second critic (twin_critics) from scratch"
     heads = (f"every head of the run, trained on every task's reward (the table: {name}'s head), init {init}"
              if m.get("all_heads") else f"one head, init {init}")
     lines = [f"{name} learned offline from the replay of {run_dir} at step {m['step']:,} ({m['size']:,} transitions, "
              f"{100 * m['rewarded_share']:.2f}% rewarded for it): {heads}, "
-             f"{reads}, the run's agent without its imitation losses, with "
+             f"{reads}, the run's agent{'' if m.get('imitation') else ' without its imitation losses'}, with "
              f"overrides: {sets}; {episodes} greedy test episodes per evaluation. Q(s, mu(s)) at 2000 replayed "
              "states, those where the task is rewarded and the others; saturation: the share of pre-tanh outputs "
              "past |u| = 3 there." + ("" if not m["added"] else

@@ -406,7 +406,9 @@ def test_offline_head_starts_from_the_run_s_head_and_learns_from_its_replay(tmp_
     assert whole.state.actor.input_masks is None and whole.config.head_inputs == "all"
     assert script["parse_sets"](["twin_critics=true", "target_noise=0.2", "actor_delay=2"]) == \
         {"twin_critics": True, "target_noise": 0.2, "actor_delay": 2}
-    for bad in ("nonsense=1", "twin_critics=maybe", "tau"):
+    with pytest.raises(ValueError, match="need --all-heads"):  # one head has no other head to choose
+        script["offline_learner"](run, task, {"bootstrap": "best-head"}, "fresh", 0)
+    for bad in ("nonsense=1", "twin_critics=maybe", "tau", "actor_delay=2.5"):
         with pytest.raises(ValueError, match="--set"):
             script["parse_sets"]([bad])
     out = tmp_path / "offline.md"

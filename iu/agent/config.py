@@ -197,7 +197,7 @@ class AgentConfig:
     heads' actions, the step of generalised policy improvement, Barreto et al. 2017): a head whose
     actor has not learned its task is valued as the best chain of the other heads' actions that
     its critic knows, not as its own actor, which its critic overvalues. K target-critic passes
-    per update instead of one; needs the autograd learner."""
+    per critic and update instead of one; needs the autograd learner."""
 
     behaviour_cloning: float = 0.0
     """TD3+BC's alpha (Fujimoto and Gu 2021; they use 2.5): every head's actor loss becomes
