@@ -76,39 +76,39 @@ def offline_learner(run, task: int, overrides: dict, init: str, seed: int, maske
               "head_imitation": 0.0, **({} if masked else {"head_inputs": "all"}), **overrides}
     cfg = dataclasses.replace(base.config, **fields)
     masks = base.state.actor.input_masks if masked else None
-    if all_heads:  # every head of the run, as its own learner has them
-        if actor_from is not None:
-            raise ValueError("--actor-from starts one head; it does not go with --all-heads")
-        learner = AutogradLearner(cfg, base.obs_dim, base.action_dim, base.num_heads, seed=seed, input_masks=masks)
-        learner.obs_norm = base.obs_norm
-        if init == "run":
-            s, r = learner.state, base.state
-            for net, src in ((s.actor, r.actor), (s.target_actor, r.target_actor), (s.critic, r.critic),
-                             (s.target_critic, r.target_critic)):
-                net.load_state_dict(src.state_dict())
-        return learner
-    if cfg.bootstrap != "own" or cfg.head_imitation > 0:
+    if all_heads and actor_from is not None:
+        raise ValueError("--actor-from starts one head; it does not go with --all-heads")
+    if not all_heads and (cfg.bootstrap != "own" or cfg.head_imitation > 0):
         raise ValueError("bootstrap and head_imitation choose among the heads: they need --all-heads")
-    learner = AutogradLearner(cfg, base.obs_dim, base.action_dim, 1, seed=seed,
-                              input_masks=None if masks is None else masks[task:task + 1])
-    learner.obs_norm = base.obs_norm  # frozen: nothing calls observe()
-    if init == "run":
-        s, r = learner.state, base.state
-        with torch.no_grad():
-            a = task if actor_from is None else actor_from
-            for net, src, h in ((s.actor, r.actor, a), (s.target_actor, r.target_actor, a),
-                                (s.critic, r.critic, task), (s.target_critic, r.target_critic, task)):
-                for name, p in net.named_parameters():
-                    q = getattr(src, name)
-                    p.copy_(q[h:h + 1] if q.shape[0] == base.num_heads and p.shape[0] == 1 else q)
-            if actor_from is not None and masks is not None:
-                # Columns the source head never read start at weight 0: the actor begins as that
-                # head exactly, and learns to read them.
-                unseen = (masks[actor_from] == 0) & (masks[task] > 0)
-                for net in (s.actor, s.target_actor):
-                    net.w1[:, unseen] = 0.0
-    elif actor_from is not None:
+    if actor_from is not None and init != "run":
         raise ValueError("an actor from another head needs --init run")
+    if masks is not None and not all_heads:
+        masks = masks[task:task + 1]
+    learner = AutogradLearner(cfg, base.obs_dim, base.action_dim, base.num_heads if all_heads else 1, seed=seed,
+                              input_masks=masks)
+    learner.obs_norm = base.obs_norm  # frozen: nothing calls observe()
+    if init != "run":
+        return learner
+    s, r = learner.state, base.state
+    if all_heads:  # every head of the run, as its own learner has them
+        for net, src in ((s.actor, r.actor), (s.target_actor, r.target_actor), (s.critic, r.critic),
+                         (s.target_critic, r.target_critic)):
+            net.load_state_dict(src.state_dict())
+        return learner
+    with torch.no_grad():
+        a = task if actor_from is None else actor_from
+        for net, src, h in ((s.actor, r.actor, a), (s.target_actor, r.target_actor, a),
+                            (s.critic, r.critic, task), (s.target_critic, r.target_critic, task)):
+            for name, p in net.named_parameters():
+                q = getattr(src, name)
+                p.copy_(q[h:h + 1] if q.shape[0] == base.num_heads and p.shape[0] == 1 else q)
+        run_masks = r.actor.input_masks
+        if actor_from is not None and run_masks is not None and masked:
+            # Columns the source head never read start at weight 0: the actor begins as that
+            # head exactly, and learns to read them.
+            unseen = (run_masks[actor_from] == 0) & (run_masks[task] > 0)
+            for net in (s.actor, s.target_actor):
+                net.w1[:, unseen] = 0.0
     return learner
 
 
