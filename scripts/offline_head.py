@@ -85,7 +85,7 @@ def offline_learner(run, task: int, overrides: dict, init: str, seed: int, maske
     if masks is not None and not all_heads:
         masks = masks[task:task + 1]
     learner = AutogradLearner(cfg, base.obs_dim, base.action_dim, base.num_heads if all_heads else 1, seed=seed,
-                              input_masks=masks)
+                              input_masks=masks, intentional=task if all_heads else None)
     learner.obs_norm = base.obs_norm  # frozen: nothing calls observe()
     if init != "run":
         return learner

@@ -76,7 +76,8 @@ def test_same_seed_gives_bit_identical_metrics(tmp_path):
 
 LEARNING_OPTIONS = dict(n_step=3, target_clip=True, twin_critics=True, target_noise=0.2, actor_delay=2,
                         exploration="gaussian", epsilon=0.1, obs_norm=True, rewarded_fraction=0.5, rare_share=0.2,
-                        preact_l2=0.1, self_imitation=0.5, head_imitation=0.5)
+                        preact_l2=0.1, self_imitation=0.5, head_imitation=0.5, bootstrap="best-other-head",
+                        bootstrap_heads="intentional")
 
 
 @pytest.mark.parametrize("options", [{}, LEARNING_OPTIONS], ids=["default-agent", "learning-options"])

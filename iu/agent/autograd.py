@@ -30,16 +30,17 @@ def resolve_learner(config: AgentConfig) -> str:
 
 
 def make_learner(config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0,
-                 announce: bool = False, input_masks=None) -> Learner:
+                 announce: bool = False, input_masks=None, intentional: int | None = None) -> Learner:
     """The learner `resolve_learner(config)` names; with `announce`, one line on stderr when
     "auto" falls back to autograd (and why). `input_masks` (num_heads, obs_dim): the per-head
-    input masks that `head_inputs` "task" needs."""
+    input masks that `head_inputs` "task" needs; `intentional`: the intentional head's index,
+    which `bootstrap_heads` "intentional" needs."""
     kind = resolve_learner(config)
     if announce and config.learner == "auto" and kind == "autograd":
         print(f"iu: the fast learner does not implement {', '.join(config.fast_path_gaps())}; "
               f"training with the autograd learner", file=sys.stderr)
     cls = AutogradLearner if kind == "autograd" else Learner
-    return cls(config, obs_dim, action_dim, num_heads, seed=seed, input_masks=input_masks)
+    return cls(config, obs_dim, action_dim, num_heads, seed=seed, input_masks=input_masks, intentional=intentional)
 
 
 class AutogradLearner(Learner):
@@ -54,8 +55,13 @@ class AutogradLearner(Learner):
     kind = "autograd"
 
     def __init__(self, config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0,
-                 input_masks=None):
-        super().__init__(config, obs_dim, action_dim, num_heads, seed=seed, input_masks=input_masks)
+                 input_masks=None, intentional: int | None = None):
+        super().__init__(config, obs_dim, action_dim, num_heads, seed=seed, input_masks=input_masks,
+                         intentional=intentional)
+        if config.bootstrap_heads == "intentional" and intentional is None:
+            raise ValueError("bootstrap_heads 'intentional' needs the learner's intentional head (intentional=...)")
+        if config.bootstrap == "best-other-head" and num_heads < 2:
+            raise ValueError("bootstrap 'best-other-head' needs at least two heads (there is no other head)")
         self.critic2 = self.target_critic2 = self.critic2_opt = None
         if config.twin_critics:
             gen = torch.Generator().manual_seed(int(seed) + 7919)  # its own initialisation
@@ -75,6 +81,27 @@ class AutogradLearner(Learner):
             pairs.append((self.critic2, self.target_critic2, self.critic2_opt))
         return pairs
 
+    def _bootstrap_values(self, target: Critic, next_obs: torch.Tensor, next_action: torch.Tensor) -> torch.Tensor:
+        """The next state's value in each head's TD target, (B, K), as `bootstrap` and
+        `bootstrap_heads` choose: `Q'_i(s', mu'_i(s'))` (eq. 2), or the max over the heads j (all,
+        or all but i) of `Q'_i(s', mu'_j(s'))`."""
+        cfg = self.config
+        B, K, A = next_action.shape
+        if cfg.bootstrap == "own":
+            return target(next_obs, next_action)
+        if cfg.bootstrap_heads == "all":  # (B, K_i, K_j), then the max over j
+            q = torch.stack([target(next_obs, next_action[:, j]) for j in range(K)], dim=2)
+            if cfg.bootstrap == "best-other-head":
+                q = q.masked_fill(torch.eye(K, dtype=torch.bool, device=q.device), -torch.inf)
+            return q.amax(dim=2)
+        i = self.intentional  # one head: its critic at every candidate action in one batch of B * J rows
+        candidates = [j for j in range(K) if cfg.bootstrap == "best-head" or j != i]
+        J = len(candidates)
+        q_i = target.head_forward(next_obs.repeat_interleave(J, dim=0), next_action[:, candidates].reshape(B * J, A), i)
+        q = target(next_obs, next_action)
+        q[:, i] = q_i.view(B, J).amax(dim=1)
+        return q
+
     def update(self, batch: Batch, *, as_tensors: bool = False) -> dict[str, Any]:
         """One update from `batch` (see `Learner.update`): the critic step(s), then, every
         `actor_delay` updates, the actor step through the first critic and the soft update of
@@ -90,11 +117,7 @@ class AutogradLearner(Learner):
                 next_action = (next_action + noise).clamp_(-1.0, 1.0)
             next_q = None
             for _, target, _ in critics:  # clipped double Q: the smaller target per head
-                if cfg.bootstrap == "best-head":  # max_j Q'_i(s', mu'_j(s')): (B, K_i, K_j), then max over j
-                    q_next = torch.stack([target(next_obs, next_action[:, j]) for j in range(next_action.shape[1])],
-                                         dim=2).amax(dim=2)
-                else:
-                    q_next = target(next_obs, next_action)
+                q_next = self._bootstrap_values(target, next_obs, next_action)
                 next_q = q_next if next_q is None else torch.minimum(next_q, q_next)
             y = td_target(rewards, next_q, 1.0 - terminal, cfg.gamma, batch.steps, self.target_bounds)
 

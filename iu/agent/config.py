@@ -11,7 +11,8 @@ PRECISIONS = ("auto", "float32", "bfloat16")
 LEARNERS = ("auto", "fast", "autograd")
 HEAD_INPUTS = ("all", "task")
 SELF_IMITATION_BASELINES = ("critic", "mean")
-BOOTSTRAPS = ("own", "best-head")
+BOOTSTRAPS = ("own", "best-head", "best-other-head")
+BOOTSTRAP_HEADS = ("all", "intentional")
 EXPLORATIONS = ("ou", "gaussian")
 AUTO_BFLOAT16_MIN_HEADS = 6
 """"auto" runs bfloat16 from this many heads on a CPU with bf16 matmul instructions. Measured on
@@ -196,8 +197,18 @@ class AgentConfig:
     target action by its own target critic, `max_j Q'_i(s', mu'_j(s'))` (Q-learning over the
     heads' actions, the step of generalised policy improvement, Barreto et al. 2017): a head whose
     actor has not learned its task is valued as the best chain of the other heads' actions that
-    its critic knows, not as its own actor, which its critic overvalues. K target-critic passes
-    per critic and update instead of one; needs the autograd learner."""
+    its critic knows, not as its own actor, which its critic overvalues; or "best-other-head",
+    the best of the other heads' target actions, `max_{j != i} Q'_i(s', mu'_j(s'))`: the critic
+    then values "this action, then the best chain of the other heads' actions", a policy that
+    its own actor can improve on but not inflate (the critic's error at its own actor's actions,
+    which are off the replay's data, does not enter its target). K target-critic passes per
+    critic and update instead of one (`bootstrap_heads` "all"); needs the autograd learner."""
+
+    bootstrap_heads: str = "all"
+    """The heads whose TD target `bootstrap` sets: "all" (default), or "intentional", the
+    intentional head alone (every other head bootstraps from its own action, eq. 2): the head of
+    the hard task, whose own actor has nothing to bootstrap from, at the cost of K passes of one
+    head's critic instead of K of every head's."""
 
     behaviour_cloning: float = 0.0
     """TD3+BC's alpha (Fujimoto and Gu 2021; they use 2.5): every head's actor loss becomes
@@ -352,6 +363,12 @@ class AgentConfig:
         for name, allowed in (("learner", LEARNERS), ("head_inputs", HEAD_INPUTS), ("self_imitation_baseline", SELF_IMITATION_BASELINES), ("bootstrap", BOOTSTRAPS), ("exploration", EXPLORATIONS), ("preset", tuple(AGENT_PRESETS))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"AgentConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
+        if self.bootstrap_heads not in BOOTSTRAP_HEADS:
+            raise ValueError(f"AgentConfig.bootstrap_heads must be one of {BOOTSTRAP_HEADS}, "
+                             f"got {self.bootstrap_heads!r}")
+        if self.bootstrap_heads != "all" and self.bootstrap == "own":
+            raise ValueError(f"AgentConfig.bootstrap_heads {self.bootstrap_heads!r} needs a bootstrap other than "
+                             "'own' (--bootstrap best-head or best-other-head)")
         if self.self_imitation_baseline != "critic" and self.self_imitation == 0:
             raise ValueError(f"AgentConfig.self_imitation_baseline {self.self_imitation_baseline!r} "
                              "needs self_imitation > 0 (--self-imitation W)")

@@ -249,10 +249,14 @@ class Learner:
     kind = "fast"
 
     def __init__(self, config: AgentConfig, obs_dim: int, action_dim: int, num_heads: int, seed: int = 0,
-                 input_masks: np.ndarray | torch.Tensor | None = None):
+                 input_masks: np.ndarray | torch.Tensor | None = None, intentional: int | None = None):
         for name, v in (("obs_dim", obs_dim), ("action_dim", action_dim), ("num_heads", num_heads)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
                 raise ValueError(f"Learner {name} must be a positive integer, got {v!r}")
+        if intentional is not None and not 0 <= intentional < num_heads:
+            raise ValueError(f"Learner intentional head {intentional} out of range [0, {num_heads})")
+        # The intentional head's index, where the update treats it apart (bootstrap_heads).
+        self.intentional = None if intentional is None else int(intentional)
         check_device(config.device, "Learner")
         self.config = config
         self.obs_dim, self.action_dim, self.num_heads = int(obs_dim), int(action_dim), int(num_heads)

@@ -55,7 +55,7 @@ def load_run(path: str | Path) -> LoadedRun:
         agent = dataclasses.replace(agent, device="cpu")
     learner = make_learner(
         agent, env.observation_space.shape[0], env.action_space.shape[0], len(task_names),
-        seed=config.seed, input_masks=head_input_masks(agent, env),
+        seed=config.seed, input_masks=head_input_masks(agent, env), intentional=intentional,
     )
     learner.load_state_dict(ckpt["learner"])
     return LoadedRun(path, config, task_names, intentional, learner, ckpt["step"], make_env)

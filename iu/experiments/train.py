@@ -354,7 +354,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
     agent_cfg = config.agent
 
     learner = make_learner(agent_cfg, obs_dim, action_dim, num_heads, seed=config.seed,
-                           input_masks=head_input_masks(agent_cfg, env))
+                           input_masks=head_input_masks(agent_cfg, env), intentional=intentional)
     # Preallocated at full size; its pages are only touched as it fills.
     replay = ReplayBuffer(
         agent_cfg.replay_size, obs_dim, action_dim, num_heads, seed=config.seed, device=agent_cfg.device,
