@@ -3,6 +3,7 @@
 
     .venv/bin/python scripts/critic_values.py sweeps/learning/default-task-inputs-segment-fig5-left-k7-s0
     .venv/bin/python scripts/critic_values.py RUN_DIR --window 40000 --states 3000 --out critic-values.md
+    .venv/bin/python scripts/critic_values.py RUN_DIR --head-actions --states 2000
 
 Loads the run's checkpoint (saved with its replay) and, at up to `--states` of the newest
 `--window` stored transitions per group, splits them per head i by whether the transition's
@@ -13,7 +14,9 @@ return is not the critic's target: the time limit bootstraps, so a value can exc
 gamma^(steps left) / (1 - gamma); it shows how much reward the behaviour collected from such
 states. A critic that scores a head's rewarded states far above the others has learned what
 the task rewards; a head that still scores 0 in test episodes then has an actor that does not
-reach those states. Reads the checkpoint only; writes nothing but `--out`.
+reach those states. With `--head-actions`, the intentional head's critic at every head's greedy
+action instead: whether it tells one head's action from another's (the action gap that its
+actor's gradient climbs). Reads the checkpoint only; writes nothing but `--out`.
 """
 
 from __future__ import annotations
@@ -25,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 
-def critic_values(run_dir: Path, window: int, states: int, seed: int = 0) -> dict:
-    """{"step", "gamma", "rows": one dict per head} for `run_dir` (see the module's docstring)."""
+def _run_and_replay(run_dir: Path):
+    """The loaded run and its checkpoint's stored transitions (one torch thread)."""
     import torch
 
     from iu.agent.replay import ReplayBuffer
@@ -38,7 +41,14 @@ def critic_values(run_dir: Path, window: int, states: int, seed: int = 0) -> dic
     replay = load_checkpoint(run_dir / CHECKPOINT_NAME).get("replay")
     if not replay or not int(replay["size"]):
         raise ValueError(f"{run_dir}: its checkpoint holds no replay (trained with save_replay off?)")
-    stored = ReplayBuffer.stored_transitions(replay)
+    return run, ReplayBuffer.stored_transitions(replay)
+
+
+def critic_values(run_dir: Path, window: int, states: int, seed: int = 0) -> dict:
+    """{"step", "gamma", "rows": one dict per head} for `run_dir` (see the module's docstring)."""
+    import torch
+
+    run, stored = _run_and_replay(run_dir)
     obs, action, rewards, episode_end = stored["obs"], stored["action"], stored["rewards"], stored["last"]
     if episode_end is None:
         raise ValueError(f"{run_dir}: its replay predates the episode-end column; retrain to read its returns")
@@ -74,6 +84,49 @@ def critic_values(run_dir: Path, window: int, states: int, seed: int = 0) -> dic
     return {"step": run.step, "gamma": gamma, "rows": rows}
 
 
+def head_action_values(run_dir: Path, window: int, states: int, seed: int = 0) -> dict:
+    """{"step", "task", "rows"}: the intentional head's critic at every head's greedy action, at up
+    to `states` of the newest `window` replayed states split by whether the intentional task's
+    reward is positive. One row per group and head j: the mean of Q_I(s, mu_j(s)) and the share of
+    the states where head j's action is the one Q_I values most; and per group the mean spread
+    max_j - min_j, the gap that the critic's action gradient has to find."""
+    import torch
+
+    run, stored = _run_and_replay(run_dir)
+    obs, rewards = stored["obs"], stored["rewards"]
+    n, head = len(rewards), run.intentional_index
+    lo = max(0, n - window)
+    learner, rng = run.learner, np.random.default_rng(seed)
+    rows = []
+    for group, rows_in in (("rewarded", np.flatnonzero(rewards[lo:, head] > 0) + lo),
+                           ("not rewarded", np.flatnonzero(rewards[lo:, head] <= 0) + lo)):
+        if not len(rows_in):
+            continue
+        pick = rng.choice(rows_in, min(states, len(rows_in)), replace=False)
+        x = torch.from_numpy(learner._obs_array(obs[pick]))
+        with torch.no_grad():
+            mu = learner.state.actor(x)  # (B, K, A)
+            q = torch.stack([learner.state.critic(x, mu[:, j])[:, head] for j in range(mu.shape[1])], dim=1)
+        best = np.bincount(q.argmax(dim=1).numpy(), minlength=q.shape[1]) / len(pick)
+        spread = (q.amax(dim=1) - q.amin(dim=1)).mean().item()
+        for j, task in enumerate(run.task_names):
+            rows.append({"group": group, "states": len(pick), "head": task, "Q_I(s, mu_j)": q[:, j].mean().item(),
+                         "best": float(best[j]), "spread": spread})
+    return {"step": run.step, "task": run.task_names[head], "rows": rows}
+
+
+def head_action_table(run_dir: Path, result: dict, window: int) -> str:
+    lines = [f"The {result['task']} critic of {run_dir} at step {result['step']:,} at every head's greedy action: "
+             f"the newest {window:,} replayed transitions, split by whether {result['task']} is rewarded "
+             "(best: the share of the states where that head's action is the one the critic values most; spread: "
+             "the mean over states of max_j - min_j).", "",
+             "| states | n | head j | Q(s, mu_j(s)) | best | spread |", "|---|---:|---|---:|---:|---:|"]
+    for r in result["rows"]:
+        lines.append(f"| {r['group']} | {r['states']} | {r['head']} | {r['Q_I(s, mu_j)']:.1f} | {100 * r['best']:.1f}% "
+                     f"| {r['spread']:.2f} |")
+    return "\n".join(lines) + "\n"
+
+
 def table(run_dir: Path, result: dict, window: int, states: int) -> str:
     keys = list(result["rows"][0])[1:]
     lines = [f"Critic values of {run_dir} at step {result['step']:,}: the newest {window:,} replayed transitions, "
@@ -93,11 +146,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--window", type=int, default=40_000, help="newest stored transitions to read (default 40000)")
     p.add_argument("--states", type=int, default=3000, help="states per head and group (default 3000)")
     p.add_argument("--out", type=Path, help="also write the table to this file")
+    p.add_argument("--head-actions", action="store_true",
+                   help="instead: the intentional head's critic at every head's greedy action")
     args = p.parse_args(argv)
     if args.window < 1 or args.states < 1:
         p.error(f"--window and --states must be at least 1, got {args.window} and {args.states}")
     try:
-        text = table(args.run, critic_values(args.run, args.window, args.states), args.window, args.states)
+        if args.head_actions:
+            text = head_action_table(args.run, head_action_values(args.run, args.window, args.states), args.window)
+        else:
+            text = table(args.run, critic_values(args.run, args.window, args.states), args.window, args.states)
     except (ValueError, FileNotFoundError) as e:
         print(f"critic_values: {e}", file=sys.stderr)
         return 2

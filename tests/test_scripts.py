@@ -226,9 +226,13 @@ def test_pad_stages_starts_episodes_with_blocks_at_the_pad(tmp_path: Path, monke
 def test_critic_values_splits_replayed_states_by_reward(tmp_path: Path, capsys) -> None:
     """Each head's replayed states split into rewarded and not, whose shares add up to 1 and whose
     returns are the stored rewards' discounted sums to each episode's end, computed here per
-    200-step episode; a run without a checkpoint is a clear error."""
+    200-step episode; a run without a checkpoint is a clear error. With --head-actions, the
+    intentional critic at every head's action, as computed here at every state."""
+    import torch
+
     from iu.agent import AgentConfig
     from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from iu.experiments.run import load_run
     from iu.experiments.train import TrainConfig, train
 
     run = train(TrainConfig(experiment="fig3-left", tasks=6, steps=400, eval_every=200, eval_episodes=1,
@@ -256,6 +260,22 @@ def test_critic_values_splits_replayed_states_by_reward(tmp_path: Path, capsys) 
     printed = capsys.readouterr().out
     assert "| near(red, blue) |" in printed and out.read_text() == printed
     assert script["main"]([str(tmp_path / "missing")]) == 2 and "critic_values:" in capsys.readouterr().err
+    # --head-actions: every state of each group (states >= the window), so the means are by hand.
+    heads = script["head_action_values"](run, window=400, states=400)
+    loaded = load_run(run)
+    stored = ReplayBuffer.stored_transitions(load_checkpoint(run / CHECKPOINT_NAME)["replay"])
+    intentional = loaded.intentional_index
+    for group, rows_in in (("rewarded", rewards[:, intentional] > 0), ("not rewarded", rewards[:, intentional] <= 0)):
+        rows = [r for r in heads["rows"] if r["group"] == group]
+        assert len(rows) == 6 and sum(r["best"] for r in rows) == pytest.approx(1.0)
+        x = torch.from_numpy(loaded.learner._obs_array(stored["obs"][rows_in]))
+        with torch.no_grad():
+            mu = loaded.learner.state.actor(x)
+            q = torch.stack([loaded.learner.state.critic(x, mu[:, j])[:, intentional] for j in range(6)], 1)
+        assert [r["Q_I(s, mu_j)"] for r in rows] == pytest.approx(q.mean(0).tolist(), rel=1e-4, abs=1e-4)
+        assert rows[0]["spread"] == pytest.approx((q.amax(1) - q.amin(1)).mean().item(), rel=1e-4, abs=1e-4)
+    assert script["main"]([str(run), "--head-actions", "--window", "400"]) == 0
+    assert "| not rewarded | " in capsys.readouterr().out
 
 
 def test_composition_plays_each_head_three_ways_on_the_eval_scenes(tmp_path: Path, monkeypatch, capsys) -> None:
