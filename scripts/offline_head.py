@@ -84,6 +84,8 @@ def offline_learner(run, task: int, overrides: dict, init: str, seed: int, maske
         raise ValueError("an actor from another head needs --init run")
     if masks is not None and not all_heads:
         masks = masks[task:task + 1]
+    # bootstrap_heads "intentional" offline means the head under study (`task`), which need not be
+    # the run's intentional head.
     learner = AutogradLearner(cfg, base.obs_dim, base.action_dim, base.num_heads if all_heads else 1, seed=seed,
                               input_masks=masks, intentional=task if all_heads else None)
     learner.obs_norm = base.obs_norm  # frozen: nothing calls observe()

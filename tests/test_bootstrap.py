@@ -121,6 +121,25 @@ def test_with_twin_critics_the_smaller_of_the_two_best_head_targets():
     assert learner.update(b)["critic_loss"] == pytest.approx(expected, rel=1e-5)
 
 
+def test_with_twin_critics_the_intentional_head_alone_takes_the_smaller_of_the_two():
+    intentional = 2
+    learner = _learner("best-other-head", twin_critics=True, intentional=intentional, bootstrap_heads="intentional")
+    b = _batch(4)
+    with torch.no_grad():
+        critics = (learner.state.target_critic, learner.target_critic2)
+        for c in critics:
+            c.v.mul_(300.0)
+        next_action = actor_forward(learner.state.target_actor, b.next_obs)
+        values = []
+        for c in critics:
+            q = torch.stack([critic_forward(c, b.next_obs, next_action[:, j]) for j in range(K)], dim=2)
+            v = torch.diagonal(q, dim1=1, dim2=2).clone()
+            v[:, intentional] = q[:, intentional, :intentional].amax(dim=1)  # the heads other than 2
+            values.append(v)
+        expected = _expected_loss(learner, b, torch.minimum(*values))
+    assert learner.update(b)["critic_loss"] == pytest.approx(expected, rel=1e-5)
+
+
 def test_the_bootstrap_is_checked_and_needs_the_autograd_learner():
     with pytest.raises(ValueError, match="bootstrap"):
         agent_config("default", bootstrap="max")

@@ -265,6 +265,7 @@ def test_critic_values_splits_replayed_states_by_reward(tmp_path: Path, capsys) 
     loaded = load_run(run)
     stored = ReplayBuffer.stored_transitions(load_checkpoint(run / CHECKPOINT_NAME)["replay"])
     intentional = loaded.intentional_index
+    assert intentional != 0  # a column mixed up with head 0 would show
     for group, rows_in in (("rewarded", rewards[:, intentional] > 0), ("not rewarded", rewards[:, intentional] <= 0)):
         rows = [r for r in heads["rows"] if r["group"] == group]
         assert len(rows) == 6 and sum(r["best"] for r in rows) == pytest.approx(1.0)
