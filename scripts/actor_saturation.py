@@ -27,14 +27,12 @@ def measure(run_dir: Path, states: int, seed: int = 0) -> dict:
     """One row for `run_dir` (see the module's docstring)."""
     import torch
 
-    from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from iu.experiments.checkpoint import load_replay
     from iu.experiments.run import load_run
 
     torch.set_num_threads(1)
     run = load_run(run_dir)
-    replay = load_checkpoint(run_dir / CHECKPOINT_NAME).get("replay")
-    if not replay or not int(replay["size"]):
-        raise ValueError(f"{run_dir}: its checkpoint holds no replay (trained with save_replay off?)")
+    replay = load_replay(run_dir)
     learner = run.learner
     saturated_at = learner.SATURATED  # the metrics rows' actor_saturation threshold
     stored = np.asarray(replay["data"])[:int(replay["size"]), :learner.obs_dim]

@@ -33,15 +33,12 @@ def _run_and_replay(run_dir: Path):
     import torch
 
     from iu.agent.replay import ReplayBuffer
-    from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from iu.experiments.checkpoint import load_replay
     from iu.experiments.run import load_run
 
     torch.set_num_threads(1)
     run = load_run(run_dir)
-    replay = load_checkpoint(run_dir / CHECKPOINT_NAME).get("replay")
-    if not replay or not int(replay["size"]):
-        raise ValueError(f"{run_dir}: its checkpoint holds no replay (trained with save_replay off?)")
-    return run, ReplayBuffer.stored_transitions(replay)
+    return run, ReplayBuffer.stored_transitions(load_replay(run_dir))
 
 
 def critic_values(run_dir: Path, window: int, states: int, seed: int = 0) -> dict:

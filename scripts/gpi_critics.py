@@ -102,16 +102,14 @@ def measure(run_dir: Path, task: str | None, updates: int, batch_size: int, init
     import torch
 
     from iu.agent.replay import ReplayBuffer
-    from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from iu.experiments.checkpoint import load_replay
     from iu.experiments.evaluate import ComposedPolicy, Evaluator
     from iu.experiments.run import load_run
 
     torch.set_num_threads(1)
     run = load_run(run_dir)
     head = run.intentional_index if task is None else run.head_index(task)
-    replay_state = load_checkpoint(run_dir / CHECKPOINT_NAME).get("replay")
-    if not replay_state or not int(replay_state["size"]):
-        raise ValueError(f"{run_dir}: its checkpoint holds no replay (trained with save_replay off?)")
+    replay_state = load_replay(run_dir)
     critics, loss = fit_task_critics(run, replay_state, head, updates, batch_size, init)
     if save:
         torch.save(critics.state_dict(), save)

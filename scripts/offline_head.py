@@ -157,7 +157,7 @@ def measure(run_dir: Path, task: str | None, overrides: dict, init: str, updates
     from tqdm import tqdm
 
     from iu.agent.replay import ReplayBuffer
-    from iu.experiments.checkpoint import CHECKPOINT_NAME, load_checkpoint
+    from iu.experiments.checkpoint import load_replay
     from iu.experiments.evaluate import Evaluator
     from iu.experiments.run import load_run
 
@@ -165,9 +165,7 @@ def measure(run_dir: Path, task: str | None, overrides: dict, init: str, updates
     torch.manual_seed(seed)
     run = load_run(run_dir)
     head = run.intentional_index if task is None else run.head_index(task)
-    replay_state = load_checkpoint(run_dir / CHECKPOINT_NAME).get("replay")
-    if not replay_state or not int(replay_state["size"]):
-        raise ValueError(f"{run_dir}: its checkpoint holds no replay (trained with save_replay off?)")
+    replay_state = load_replay(run_dir)
     learner = offline_learner(run, head, overrides, init, seed, masked,
                                None if actor_from is None else run.head_index(actor_from), all_heads)
     if actor_state is not None:  # e.g. scripts/clone_scripted.py --save: a one-head actor of this shape

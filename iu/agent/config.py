@@ -360,12 +360,9 @@ class AgentConfig:
         if self.reward_min > self.reward_max:
             raise ValueError(f"AgentConfig.reward_min ({self.reward_min}) must not exceed "
                              f"reward_max ({self.reward_max})")
-        for name, allowed in (("learner", LEARNERS), ("head_inputs", HEAD_INPUTS), ("self_imitation_baseline", SELF_IMITATION_BASELINES), ("bootstrap", BOOTSTRAPS), ("exploration", EXPLORATIONS), ("preset", tuple(AGENT_PRESETS))):
+        for name, allowed in (("learner", LEARNERS), ("head_inputs", HEAD_INPUTS), ("self_imitation_baseline", SELF_IMITATION_BASELINES), ("bootstrap", BOOTSTRAPS), ("bootstrap_heads", BOOTSTRAP_HEADS), ("exploration", EXPLORATIONS), ("preset", tuple(AGENT_PRESETS))):
             if getattr(self, name) not in allowed:
                 raise ValueError(f"AgentConfig.{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if self.bootstrap_heads not in BOOTSTRAP_HEADS:
-            raise ValueError(f"AgentConfig.bootstrap_heads must be one of {BOOTSTRAP_HEADS}, "
-                             f"got {self.bootstrap_heads!r}")
         if self.bootstrap_heads != "all" and self.bootstrap == "own":
             raise ValueError(f"AgentConfig.bootstrap_heads {self.bootstrap_heads!r} needs a bootstrap other than "
                              "'own' (--bootstrap best-head or best-other-head)")

@@ -93,11 +93,13 @@ class ReferenceLearner:
         u = actor_preactivations(self.actor, obs)
         actions = torch.tanh(u)
         q_own = critic_forward(self.critic, obs, actions)
-        a_loss = actor_loss(q_own) if cfg.behaviour_cloning == 0 else 0.0
         if cfg.behaviour_cloning > 0:  # TD3+BC in place of eq. 4, head by head
+            a_loss = 0.0
             for i in range(actions.shape[1]):
                 lam = cfg.behaviour_cloning / q_own[:, i].detach().abs().mean()
                 a_loss = a_loss - lam * q_own[:, i].mean() + (actions[:, i] - batch.action).pow(2).mean()
+        else:
+            a_loss = actor_loss(q_own)
         for i in range(actions.shape[1] if cfg.self_imitation > 0 else 0):  # head by head
             if cfg.self_imitation_baseline == "critic":
                 baseline = q_own[:, i].detach()

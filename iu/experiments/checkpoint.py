@@ -29,6 +29,15 @@ def load_checkpoint(path: str | Path) -> dict[str, Any]:
         raise ValueError(f"cannot read checkpoint {path}: {exc}") from None
 
 
+def load_replay(run_dir: str | Path) -> dict[str, Any]:
+    """The replay state (`ReplayBuffer.state_dict`) in a run folder's checkpoint; a ValueError
+    naming the run if the checkpoint holds no transitions."""
+    replay = load_checkpoint(Path(run_dir) / CHECKPOINT_NAME).get("replay")
+    if not replay or not int(replay["size"]):
+        raise ValueError(f"{run_dir}: its checkpoint holds no replay (trained with save_replay off?)")
+    return replay
+
+
 def write_json(path: str | Path, data: Any) -> None:
     """Write `data` as indented JSON, atomically."""
     text = json.dumps(data, indent=2, sort_keys=False) + "\n"
