@@ -50,6 +50,8 @@ case "$variant" in
   default-task-inputs-segment-preact-0.01-silmean-1) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --self-imitation 1 --self-imitation-baseline mean"
                          fork='{"self_imitation": 1.0, "self_imitation_baseline": "mean"}' ;;
   default-task-inputs-segment-preact-0.01-bestother) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --bootstrap best-other-head --bootstrap-heads intentional" ;;
+  default-task-inputs-segment-preact-0.01-repeat-2) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 2" ;;
+  default-task-inputs-segment-preact-0.01-repeat-4) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4" ;;
   default-task-inputs-segment-td3) flags="--agent default --head-inputs task --schedule segment --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-td3)           flags="--agent default --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-b256)          flags="--agent default --batch-size 256" ;;

@@ -12,7 +12,7 @@ import torch
 
 from iu.agent import AgentConfig, ReplayBuffer
 from iu.experiments.run import load_run, read_metrics
-from iu.experiments.train import TrainConfig, train
+from iu.experiments.train import TrainConfig, make_env_factory, train
 
 
 def tiny(out: Path, **kw) -> TrainConfig:
@@ -197,6 +197,9 @@ def test_a_non_empty_folder_is_not_overwritten(tmp_path):
         (dict(eval_compose=-1), "eval_compose must be a whole number"),
         (dict(eval_compose=2.5), "eval_compose must be a whole number"),
         (dict(task_list="near(red, purple"), "position"),
+        (dict(action_repeat=0), "action_repeat must be a whole number >= 1 that divides"),
+        (dict(action_repeat=3), "action_repeat must be a whole number >= 1 that divides"),
+        (dict(action_repeat=True), "action_repeat must be a whole number"),
         pytest.param(dict(agent=AgentConfig(device="cuda", warmup=100)), "device 'cuda' is not available",
                      marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
     ],
@@ -322,6 +325,30 @@ def test_observe_hides_a_block_from_training_and_from_a_reloaded_run(tmp_path):
     with pytest.raises(ValueError, match="observed must list distinct objects"):
         train(tiny(tmp_path / "bad", observe="red,green"), progress=False)
     assert not (tmp_path / "bad").exists()
+
+
+def test_action_repeat_holds_each_action_for_several_control_steps(tmp_path):
+    """With action_repeat 4 the playroom decides every 0.2 s: an episode of 50 decisions (the
+    same 10 s), a full-speed action moves the fist 0.2 s at full speed where one control step
+    moves it 0.05 s (less the substep that reaches the speed from rest), videos play at 5 frames per second,
+    and a reloaded run builds the same playroom."""
+    moved = {}
+    for repeat in (1, 4):
+        env = make_env_factory(tiny(tmp_path, action_repeat=repeat).resolved())()
+        assert env.episode_steps == 200 // repeat and env.metadata["render_fps"] == 20 // repeat
+        env.reset(seed=0)
+        before = env.positions()["fist"].copy()
+        towards_centre = -np.sign(before[0])  # away from the nearest wall, clear of seed 0's blocks
+        env.step(np.array([towards_centre, 0.0], dtype=np.float32))
+        moved[repeat] = (env.positions()["fist"] - before) * towards_centre
+    # From rest the first 0.01-s substep is spent reaching the speed; then 0.5 m/s throughout.
+    assert 0.02 < moved[1][0] <= 0.5 * 0.05 and abs(moved[1][1]) < 1e-3
+    assert moved[4][0] == pytest.approx(moved[1][0] + 3 * 0.5 * 0.05, abs=1e-3) and abs(moved[4][1]) < 1e-3
+    run = train(tiny(tmp_path / "run", steps=400, eval_every=200, action_repeat=4), progress=False)
+    assert [r["step"] for r in read_metrics(run)] == [0, 200, 400]
+    assert load_run(run).make_env().episode_steps == 50
+    with pytest.raises(ValueError, match="--action-repeat is a playroom option"):
+        TrainConfig(env="Pendulum-v1", action_repeat=2).resolved()
 
 
 def test_composed_evaluations_sum_every_episodes_choices_and_a_single_head_run_has_none(tmp_path):

@@ -23,7 +23,7 @@ from iu.agent import AgentConfig, ReplayBuffer, make_exploration, make_learner, 
 from iu.agent.behaviour import check_schedule_name
 from iu.agent.config import check_device, check_training_steps, resolve_precision, stored_agent_config
 from iu.experiments import presets
-from iu.playroom.scene import OBSERVATIONS
+from iu.playroom.scene import OBSERVATIONS, SceneConfig
 from iu.experiments.checkpoint import (
     CHECKPOINT_NAME,
     load_checkpoint,
@@ -81,6 +81,12 @@ class TrainConfig:
     """The playroom's observation: "relative" (default; the paper's: each object's position
     relative to the fist) or "full" (also the fist's position in the arena and the velocities of
     the fist and every block: where the walls are, and what is moving)."""
+    action_repeat: int = 1
+    """Control steps (0.05 s each) that the playroom holds one action for: the agent decides every
+    action_repeat x 0.05 s, each decision's rewards are read after it, and an episode is
+    200 / action_repeat decisions (the same 10 s). Above 1, one decision moves the fist further
+    (at most 2.5 cm per 0.05 s), so each action changes more of what its critic values; --steps,
+    --eval-every and --warmup count decisions."""
     observe: str | None = None
     """The objects whose positions the playroom's observation holds, separated by commas, e.g.
     "red,blue" (default: every block, then the pad). A block left out is still in the scene and
@@ -133,6 +139,11 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
+        # before any playroom is built from it
+        if isinstance(self.action_repeat, bool) or not isinstance(self.action_repeat, int) \
+                or self.action_repeat < 1 or SceneConfig.episode_steps % self.action_repeat:
+            raise ValueError(f"action_repeat must be a whole number >= 1 that divides the episode's "
+                             f"{SceneConfig.episode_steps} control steps, got {self.action_repeat!r}")
         for name in ("intentional", "out", "task_list", "env", "rewards", "heads", "observe"):  # given but empty: no silent default
             if getattr(self, name) is not None and not str(getattr(self, name)).strip(" ,;"):
                 raise ValueError(f"--{name.replace('_', '-')} must not be empty")
@@ -140,6 +151,8 @@ class TrainConfig:
             for name in ("task_list", "scale", "observation", "observe"):
                 if getattr(self, name) is not None:
                     raise ValueError(f"--{name.replace('_', '-')} is a playroom option; it does not apply with --env")
+            if self.action_repeat != 1:
+                raise ValueError("--action-repeat is a playroom option; it does not apply with --env")
             if self.agent.head_inputs != "all":  # only the playroom maps its tasks to observation columns
                 raise ValueError(f"--head-inputs {self.agent.head_inputs} is a playroom option; it does not apply with --env")
         elif self.env_kwargs is not None or self.rewards is not None or self.heads is not None:
@@ -263,6 +276,8 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
             intentional=config.intentional,
             observation=config.observation or "relative",
             observed=None if config.observe is None else tuple(n.strip() for n in config.observe.split(",") if n.strip()),
+            control_step=SceneConfig.control_step * config.action_repeat,
+            episode_steps=SceneConfig.episode_steps // config.action_repeat,
         )
 
     return make_env
