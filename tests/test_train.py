@@ -351,6 +351,24 @@ def test_action_repeat_holds_each_action_for_several_control_steps(tmp_path):
         TrainConfig(env="Pendulum-v1", action_repeat=2).resolved()
 
 
+def test_with_action_repeat_the_schedules_segments_last_as_many_seconds(tmp_path, monkeypatch):
+    """segment's 40 steps (2 s) become 10 decisions at action_repeat 4, composed's hold of 10
+    steps 2; at least one decision each; nothing changes at 1. The training loop follows them."""
+    from iu.agent.learner import Learner
+    from iu.experiments.train import schedule_timing
+
+    assert schedule_timing("segment", 4) == {"steps": 10} and schedule_timing("composed", 4) == {"steps": 10, "hold": 2}
+    assert schedule_timing("composed", 200) == {"steps": 1, "hold": 1}
+    assert schedule_timing("segment", 1) == {} and schedule_timing("fixed", 4) == {}
+    acted, act = [], Learner.act
+    monkeypatch.setattr(Learner, "act", lambda self, obs, heads: (np.ndim(heads) == 0 and acted.append(int(heads)),
+                                                                  act(self, obs, heads))[1])
+    train(tiny(tmp_path / "run", steps=400, eval_every=200, action_repeat=4, schedule="segment"), progress=False)
+    switches = [t for t in range(1, len(acted)) if acted[t] != acted[t - 1]]
+    # 40-decision segments would switch only at 40 into each 50-decision episode and at its end.
+    assert all(t % 10 == 0 for t in switches) and any(t % 50 in (10, 20, 30) for t in switches)
+
+
 def test_composed_evaluations_sum_every_episodes_choices_and_a_single_head_run_has_none(tmp_path):
     """Each evaluation of --eval-compose plays its own episodes from their first step (each
     row's choices add up to one episode's), on the same scenes as the plain one; one head has

@@ -283,6 +283,20 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
     return make_env
 
 
+def schedule_timing(schedule: str, action_repeat: int) -> dict[str, int]:
+    """The schedule's step counts (a segment's `steps`, composed's `hold`) in decisions of a
+    playroom that holds each action `action_repeat` control steps, so that they last as many
+    seconds as the defaults at 1 (at least one decision each); {} at 1."""
+    if action_repeat == 1:
+        return {}
+    import inspect
+
+    from iu.agent.behaviour import SCHEDULES
+
+    defaults = inspect.signature(SCHEDULES[schedule]).parameters
+    return {name: max(1, defaults[name].default // action_repeat) for name in ("steps", "hold") if name in defaults}
+
+
 def head_input_masks(agent: AgentConfig, env) -> np.ndarray | None:
     """The per-head input masks that `agent.head_inputs` asks of `env` (None for "all"): its
     `task_input_masks()`, (K, obs_dim) of 0 and 1, which the playroom has."""
@@ -378,7 +392,8 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         returns=agent_cfg.self_imitation > 0,
     )
     noise = make_exploration(agent_cfg, action_dim, config.seed)
-    schedule = make_schedule(config.schedule, num_heads, intentional, np.random.default_rng([config.seed, 8]))
+    schedule = make_schedule(config.schedule, num_heads, intentional, np.random.default_rng([config.seed, 8]),
+                             **schedule_timing(config.schedule, config.action_repeat))
     # The test episodes' physics in as many threads as the learner has (a sweep's worker: 1).
     evaluator = Evaluator(make_env, num_heads, intentional, config.eval_episodes,
                           config.eval_episodes_intentional, threads=torch.get_num_threads())
