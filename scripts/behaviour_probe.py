@@ -35,6 +35,7 @@ def probe(run_dir: Path, schedules: list[str], episodes: int, seed: int = 30_000
 
     from iu.agent.behaviour import make_exploration, make_schedule
     from iu.experiments.run import load_run
+    from iu.experiments.train import schedule_timing
 
     torch.set_num_threads(1)
     run = load_run(run_dir)
@@ -56,7 +57,8 @@ def probe(run_dir: Path, schedules: list[str], episodes: int, seed: int = 30_000
     rows = []
     for name in schedules:
         noise = make_exploration(run.config.agent, env.action_space.shape[0], 0)
-        schedule = make_schedule(name, K, run.intentional_index, np.random.default_rng(0))
+        schedule = make_schedule(name, K, run.intentional_index, np.random.default_rng(0),
+                                 **schedule_timing(name, run.config.action_repeat))
         out_of_reach, moved, rewards, episode_of = [], [], [], []
         for episode in range(episodes):
             obs, _ = env.reset(seed=seed + episode)

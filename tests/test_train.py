@@ -335,7 +335,7 @@ def test_action_repeat_holds_each_action_for_several_control_steps(tmp_path):
     moved = {}
     for repeat in (1, 4):
         env = make_env_factory(tiny(tmp_path, action_repeat=repeat).resolved())()
-        assert env.episode_steps == 200 // repeat and env.metadata["render_fps"] == 20 // repeat
+        assert env.episode_steps == 200 // repeat and env.metadata["render_fps"] == pytest.approx(20 / repeat)
         env.reset(seed=0)
         before = env.positions()["fist"].copy()
         towards_centre = -np.sign(before[0])  # away from the nearest wall, clear of seed 0's blocks
@@ -347,6 +347,9 @@ def test_action_repeat_holds_each_action_for_several_control_steps(tmp_path):
     run = train(tiny(tmp_path / "run", steps=400, eval_every=200, action_repeat=4), progress=False)
     assert [r["step"] for r in read_metrics(run)] == [0, 200, 400]
     assert load_run(run).make_env().episode_steps == 50
+    edited = dataclasses.replace(load_run(run).config, action_repeat=3)  # e.g. a config.json edited by hand
+    with pytest.raises(ValueError, match="action_repeat must be a whole number"):
+        make_env_factory(edited)
     with pytest.raises(ValueError, match="--action-repeat is a playroom option"):
         TrainConfig(env="Pendulum-v1", action_repeat=2).resolved()
 

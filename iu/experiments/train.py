@@ -139,11 +139,7 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
-        # before any playroom is built from it
-        if isinstance(self.action_repeat, bool) or not isinstance(self.action_repeat, int) \
-                or self.action_repeat < 1 or SceneConfig.episode_steps % self.action_repeat:
-            raise ValueError(f"action_repeat must be a whole number >= 1 that divides the episode's "
-                             f"{SceneConfig.episode_steps} control steps, got {self.action_repeat!r}")
+        check_action_repeat(self.action_repeat)  # before any playroom is built from it
         for name in ("intentional", "out", "task_list", "env", "rewards", "heads", "observe"):  # given but empty: no silent default
             if getattr(self, name) is not None and not str(getattr(self, name)).strip(" ,;"):
                 raise ValueError(f"--{name.replace('_', '-')} must not be empty")
@@ -243,6 +239,14 @@ def _check_field_types(cls: type, values: dict[str, Any]) -> None:
             raise ValueError(f"config field {name} must be {' or '.join(k.__name__ for k in kinds)}, got {value!r}")
 
 
+def check_action_repeat(action_repeat) -> None:
+    """ValueError unless `action_repeat` is a whole number >= 1 that divides the episode."""
+    if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) \
+            or action_repeat < 1 or SceneConfig.episode_steps % action_repeat:
+        raise ValueError(f"action_repeat must be a whole number >= 1 that divides the episode's "
+                         f"{SceneConfig.episode_steps} control steps, got {action_repeat!r}")
+
+
 def make_env_factory(config: TrainConfig, render_mode: str | None = None):
     """A function that builds one environment for this run (training and test episodes): an
     unwrapped playroom, or with `config.env` that Gymnasium env as a `VectorRewardEnv` (made
@@ -266,6 +270,7 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
 
     experiment = presets.get(config.experiment)
     task_list = config.stream()
+    check_action_repeat(config.action_repeat)  # also a reloaded run's (its config.json may be edited)
 
     def make_env() -> PlayroomEnv:
         return PlayroomEnv(
@@ -286,7 +291,7 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
 def schedule_timing(schedule: str, action_repeat: int) -> dict[str, int]:
     """The schedule's step counts (a segment's `steps`, composed's `hold`) in decisions of a
     playroom that holds each action `action_repeat` control steps, so that they last as many
-    seconds as the defaults at 1 (at least one decision each); {} at 1."""
+    seconds as the defaults at 1 (rounded down, at least one decision each); {} at 1."""
     if action_repeat == 1:
         return {}
     import inspect

@@ -56,13 +56,13 @@ def env_rollout(run: LoadedRun, head: int, seed: int, compose: int | None = None
         frames.append(env.render())
         if terminated or truncated:
             break
-    fps = int(env.env.metadata.get("render_fps") or 30)
+    fps = float(env.env.metadata.get("render_fps") or 30)
     env.close()
     return frames, fps
 
 
 def write_video(run: LoadedRun, task: str, out: str | Path, seed: int = 0, camera: str = "angled",
-                fps: int | None = None, compose: int | None = None) -> Path:
+                fps: float | None = None, compose: int | None = None) -> Path:
     """An MP4 of the head of `task` acting greedily for one episode (with `compose`: the heads
     composed by its critic, a choice every `compose` steps)."""
     import imageio.v2 as imageio
@@ -73,7 +73,7 @@ def write_video(run: LoadedRun, task: str, out: str | Path, seed: int = 0, camer
         fps = fps or fps_env
     else:
         frames, _, rewards, env, _ = rollout(run, head, seed, camera, compose=compose)
-        fps = fps or int(round(1.0 / env.config.control_dt))
+        fps = fps or 1.0 / env.config.control_dt  # real time (imageio takes a fractional rate)
     out = _checked_out(out, ".mp4")
     tmp = out.with_name(f".{out.stem}.partial.mp4")
     with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8) as writer:

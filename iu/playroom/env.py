@@ -64,7 +64,7 @@ class PlayroomEnv(gymnasium.Env):
             config.validate()
         self.config = config
         # A video plays at the speed of the scene: one frame per control step.
-        self.metadata = {**self.metadata, "render_fps": max(1, round(1.0 / config.control_dt))}
+        self.metadata = {**self.metadata, "render_fps": 1.0 / config.control_dt}
         self.render_mode = render_mode
         self.camera = camera       # render()'s default camera
         if camera not in CAMERAS:
