@@ -139,7 +139,6 @@ class TrainConfig:
 
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
-        check_action_repeat(self.action_repeat)  # before any playroom is built from it
         for name in ("intentional", "out", "task_list", "env", "rewards", "heads", "observe"):  # given but empty: no silent default
             if getattr(self, name) is not None and not str(getattr(self, name)).strip(" ,;"):
                 raise ValueError(f"--{name.replace('_', '-')} must not be empty")
@@ -270,7 +269,7 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
 
     experiment = presets.get(config.experiment)
     task_list = config.stream()
-    check_action_repeat(config.action_repeat)  # also a reloaded run's (its config.json may be edited)
+    check_action_repeat(config.action_repeat)  # before any playroom is built, a reloaded run's too
 
     def make_env() -> PlayroomEnv:
         return PlayroomEnv(

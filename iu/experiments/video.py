@@ -73,7 +73,7 @@ def write_video(run: LoadedRun, task: str, out: str | Path, seed: int = 0, camer
         fps = fps or fps_env
     else:
         frames, _, rewards, env, _ = rollout(run, head, seed, camera, compose=compose)
-        fps = fps or 1.0 / env.config.control_dt  # real time (imageio takes a fractional rate)
+        fps = fps or env.metadata["render_fps"]  # real time (imageio takes a fractional rate)
     out = _checked_out(out, ".mp4")
     tmp = out.with_name(f".{out.stem}.partial.mp4")
     with imageio.get_writer(tmp, fps=fps, codec="libx264", quality=7, macro_block_size=8) as writer:
