@@ -112,6 +112,26 @@ def test_segment_redraws_every_n_steps_and_resumes():
             make_schedule("segment", 4, 0, steps=bad)
 
 
+def test_segment_uniform_and_composed_draw_only_from_the_heads_given():
+    """`heads` restricts the draw, each of them about equally often; without it the draws are
+    the uniform ones over all K (the same generator calls: runs without it are unchanged)."""
+    for name, kw in (("segment", {"steps": 3}), ("uniform", {})):
+        s = make_schedule(name, 8, 7, rng=0, heads=[1, 4, 7], **kw)
+        heads = _episode(s, np.zeros((3000, 8)))
+        counts = np.bincount(heads, minlength=8)
+        assert set(heads) == {1, 4, 7} and counts[[1, 4, 7]].min() > 800
+    composed = make_schedule("composed", 8, 7, rng=0, heads=[2, 5], composed_prob=0.0)
+    assert set(_episode_composed(composed, 400, _ChoosingLearner(), np.zeros((1, 4)))) == {2, 5}
+    a, b = make_schedule("segment", 8, 0, rng=5, steps=2), make_schedule("segment", 8, 0, rng=5, steps=2,
+                                                                       heads=list(range(8)))
+    assert _episode(a, np.zeros((200, 8))) == _episode(b, np.zeros((200, 8)))
+    for bad in ([], [1, 1], [8], [-1], [True], [1.5]):
+        with pytest.raises(ValueError, match="distinct head indices in \\[0, 8\\)"):
+            make_schedule("segment", 8, 0, heads=bad)
+    with pytest.raises(ValueError, match="learned"):
+        make_schedule("learned", 8, 0, heads=[1])
+
+
 class _FakeLearner:
     def __init__(self, q):
         self.q = np.asarray(q, dtype=np.float32)

@@ -372,6 +372,43 @@ def test_with_action_repeat_the_schedules_segments_last_as_many_seconds(tmp_path
     assert all(t % 10 == 0 for t in switches) and any(t % 50 in (10, 20, 30) for t in switches)
 
 
+def test_behaviour_tasks_restrict_the_heads_followed_and_are_matched_by_formula(tmp_path, monkeypatch):
+    """--behaviour-tasks: the training loop follows only the heads of the tasks named (a named
+    compound matches its formula, spaces do not matter); a task outside the stream, a task
+    named twice and a schedule that cannot take it are refused before anything is written."""
+    from iu.agent.learner import Learner
+    from iu.experiments.train import behaviour_heads, load_run_config
+
+    pad = ["near(red, pad)", "near(blue, pad)", "near(red, pad) & near(blue, pad)"]
+    assert behaviour_heads("near(red,pad)&near(blue,pad);near(red, pad)", pad) == [2, 0]
+    assert behaviour_heads(None, pad) is None
+    three = ["near(red, pad)", "near(blue, pad)", "near(green, pad)", "gather_to_pad"]
+    assert behaviour_heads("near(red,pad) & near(blue,pad) & near(green,pad)", three) == [3]
+    with pytest.raises(ValueError, match="'near\\(red, blue\\)', which is not a task of this run's stream"):
+        behaviour_heads("near(red, blue)", pad)
+    with pytest.raises(ValueError, match="twice"):
+        behaviour_heads("near(red, pad);near(red,pad)", pad)
+
+    acted, act = [], Learner.act
+    monkeypatch.setattr(Learner, "act", lambda self, obs, heads: (np.ndim(heads) == 0 and acted.append(int(heads)),
+                                                                  act(self, obs, heads))[1])
+    config = tiny(tmp_path / "run", steps=600, eval_every=200, schedule="segment")
+    names = config.resolved().stream()
+    chosen = f"{names[4]};{names[1]}"
+    run = train(dataclasses.replace(config, behaviour_tasks=chosen), progress=False)
+    assert set(acted) == {1, 4}
+    assert json.loads((run / "config.json").read_text())["behaviour_tasks"] == chosen
+    acted.clear()
+    train(dataclasses.replace(load_run_config(run), steps=800), resume=True, progress=False)  # as config.json says
+    assert acted and set(acted) <= {1, 4}
+    for bad, message in (({"behaviour_tasks": "near(red, pad)"}, "not a task of this run's stream"),
+                         ({"behaviour_tasks": names[0], "schedule": "fixed"}, "goes with the segment"),
+                         ({"behaviour_tasks": " ; "}, "must not be empty")):
+        with pytest.raises(ValueError, match=message):
+            train(tiny(tmp_path / "bad", **{"schedule": "segment", **bad}), progress=False)
+        assert not (tmp_path / "bad").exists()
+
+
 def test_composed_evaluations_sum_every_episodes_choices_and_a_single_head_run_has_none(tmp_path):
     """Each evaluation of --eval-compose plays its own episodes from their first step (each
     row's choices add up to one episode's), on the same scenes as the plain one; one head has

@@ -14,7 +14,7 @@ Each schedule (and each noise process) should get its own `np.random.Generator`,
 
 from __future__ import annotations
 
-from typing import Any, Callable
+from typing import Any, Callable, Sequence
 
 import numpy as np
 
@@ -189,23 +189,45 @@ class SwitchOnSuccess(Schedule):
         return self.head
 
 
+def check_heads(heads: Sequence[int], num_heads: int, schedule: str) -> list[int]:
+    """`heads` as a list of distinct head indices in [0, num_heads); ValueError otherwise."""
+    heads = list(heads)
+    if (not heads or len(set(heads)) != len(heads)
+            or any(isinstance(h, bool) or not isinstance(h, (int, np.integer)) or not 0 <= h < num_heads
+                   for h in heads)):
+        raise ValueError(f"{schedule} schedule needs heads: distinct head indices in [0, {num_heads}), "
+                         f"got {heads!r}")
+    return [int(h) for h in heads]
+
+
+SUBSET_SCHEDULES = ("segment", "uniform", "composed")  # those whose draw `heads` restricts
+
+
 class Segment(Schedule):
     """SAC-X's uniform scheduler (Riedmiller et al. 2018): a head drawn uniformly from all K at
     the start of each episode and again every `steps` steps (default 40, five per 200-step
     episode), followed in between. Its two ends are the uniform mixture (`steps` 1) and
-    random-episode (`steps` >= the episode). The OU noise process is not reset at a switch."""
+    random-episode (`steps` >= the episode). The OU noise process is not reset at a switch.
+    `heads` (default: all K) restricts the draw to those heads; every head still learns from
+    what they do."""
 
     name = "segment"
 
-    def __init__(self, num_heads: int, intentional: int, rng=None, steps: int = 40):
+    def __init__(self, num_heads: int, intentional: int, rng=None, steps: int = 40,
+                 heads: Sequence[int] | None = None):
         super().__init__(num_heads, intentional, rng)
         if isinstance(steps, bool) or not isinstance(steps, (int, np.integer)) or steps < 1:
             raise ValueError(f"{self.name} schedule needs steps >= 1, got {steps!r}")
         self.steps, self.count = int(steps), 0
+        self.heads = None if heads is None else check_heads(heads, num_heads, self.name)
 
     def _choose(self) -> int:
         """A new segment: its head (here drawn uniformly), with the step count restarted."""
-        self.head, self.count = int(self.rng.integers(self.num_heads)), 0
+        if self.heads is None:
+            self.head = int(self.rng.integers(self.num_heads))
+        else:
+            self.head = self.heads[int(self.rng.integers(len(self.heads)))]
+        self.count = 0
         return self.head
 
     def _period(self) -> int:
@@ -236,8 +258,8 @@ class Uniform(Segment):
 
     name = "uniform"
 
-    def __init__(self, num_heads: int, intentional: int, rng=None):
-        super().__init__(num_heads, intentional, rng, steps=1)
+    def __init__(self, num_heads: int, intentional: int, rng=None, heads: Sequence[int] | None = None):
+        super().__init__(num_heads, intentional, rng, steps=1, heads=heads)
 
 
 class Adaptive(Schedule):
@@ -377,8 +399,8 @@ class Composed(Segment):
     name = "composed"
 
     def __init__(self, num_heads: int, intentional: int, rng=None, steps: int = 40, hold: int = 10,
-                 composed_prob: float = 0.5):
-        super().__init__(num_heads, intentional, rng, steps)
+                 composed_prob: float = 0.5, heads: Sequence[int] | None = None):
+        super().__init__(num_heads, intentional, rng, steps, heads)
         if isinstance(hold, bool) or not isinstance(hold, (int, np.integer)) or hold < 1:
             raise ValueError(f"composed schedule needs hold >= 1, got {hold!r}")
         if not 0 <= composed_prob <= 1:
@@ -439,8 +461,8 @@ def check_schedule_name(name: str) -> None:
 def make_schedule(name: str, num_heads: int, intentional: int,
                   rng: np.random.Generator | int | None = None, **options) -> Schedule:
     """The schedule called `name` (one of `SCHEDULES`); `options` go to its constructor
-    (`adaptive`: temperature, intentional_prob; `segment`: steps; `learned`: steps, memory,
-    temperature, rate; `composed`: steps, hold, composed_prob)."""
+    (`adaptive`: temperature, intentional_prob; `segment`: steps, heads; `uniform`: heads;
+    `learned`: steps, memory, temperature, rate; `composed`: steps, hold, composed_prob, heads)."""
     check_schedule_name(name)
     try:
         return SCHEDULES[name](num_heads, intentional, rng, **options)

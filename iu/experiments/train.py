@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from iu.agent import AgentConfig, ReplayBuffer, make_exploration, make_learner, make_schedule, resolve_learner
-from iu.agent.behaviour import check_schedule_name
+from iu.agent.behaviour import SUBSET_SCHEDULES, check_schedule_name
 from iu.agent.config import check_device, check_training_steps, resolve_precision, stored_agent_config
 from iu.experiments import presets
 from iu.playroom.scene import OBSERVATIONS, SceneConfig
@@ -71,6 +71,10 @@ class TrainConfig:
     schedule: str = "fixed"
     """Behaviour schedule: fixed, random-episode, switch-on-success, uniform, segment, adaptive,
     learned, composed."""
+    behaviour_tasks: str | None = None
+    """Tasks separated by ';' whose heads the segment, uniform and composed schedules draw from
+    (default: every head); every head still learns from the stream. E.g. fig5-left's 43 tasks
+    with the behaviour of its 7 pad tasks: what the extra heads add when the data stay the same."""
     save_replay: bool = True
     """Keep the replay buffer in checkpoints (needed for an exact resume; large for long runs)."""
     threads: int = 2
@@ -135,11 +139,14 @@ class TrainConfig:
         if self.observation is not None and self.observation not in OBSERVATIONS:
             raise ValueError(f"observation must be one of {', '.join(OBSERVATIONS)}, got {self.observation!r}")
         check_schedule_name(self.schedule)
+        if self.behaviour_tasks is not None and self.schedule not in SUBSET_SCHEDULES:
+            raise ValueError(f"--behaviour-tasks goes with the {', '.join(SUBSET_SCHEDULES)} schedules, "
+                             f"not {self.schedule!r}")
         check_device(self.agent.device)
 
     def resolved(self) -> "TrainConfig":
         """A copy with the defaults that depend on the preset filled in."""
-        for name in ("intentional", "out", "task_list", "env", "rewards", "heads", "observe"):  # given but empty: no silent default
+        for name in ("intentional", "out", "task_list", "env", "rewards", "heads", "observe", "behaviour_tasks"):  # given but empty: no silent default
             if getattr(self, name) is not None and not str(getattr(self, name)).strip(" ,;"):
                 raise ValueError(f"--{name.replace('_', '-')} must not be empty")
         if self.env is not None:
@@ -301,6 +308,34 @@ def schedule_timing(schedule: str, action_repeat: int) -> dict[str, int]:
     return {name: max(1, defaults[name].default // action_repeat) for name in ("steps", "hold") if name in defaults}
 
 
+def behaviour_heads(behaviour_tasks: str | None, task_names: list[str]) -> list[int] | None:
+    """The heads that `behaviour_tasks` (tasks separated by ';') names, in its order: each
+    matched to the stream's task of the same formula (a named compound as its expansion) or of
+    the same name (an --env's heads); None where it is None. ValueError for a task the stream
+    does not have, or one named twice."""
+    if behaviour_tasks is None:
+        return None
+    from iu.tasks import parse
+
+    def canonical(text: str) -> str:
+        try:
+            return str(parse(text).expand())
+        except ValueError:  # not a task of the language: an --env head's name
+            return text.strip()
+
+    stream = [canonical(name) for name in task_names]
+    heads = []
+    for name in (t.strip() for t in behaviour_tasks.split(";") if t.strip()):
+        key = canonical(name)
+        if key not in stream:
+            raise ValueError(f"--behaviour-tasks names {name!r}, which is not a task of this run's stream "
+                             f"({'; '.join(task_names)})")
+        if stream.index(key) in heads:
+            raise ValueError(f"--behaviour-tasks names {name!r} twice")
+        heads.append(stream.index(key))
+    return heads
+
+
 def head_input_masks(agent: AgentConfig, env) -> np.ndarray | None:
     """The per-head input masks that `agent.head_inputs` asks of `env` (None for "all"): its
     `task_input_masks()`, (K, obs_dim) of 0 and 1, which the playroom has."""
@@ -396,8 +431,10 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
         returns=agent_cfg.self_imitation > 0,
     )
     noise = make_exploration(agent_cfg, action_dim, config.seed)
+    subset = behaviour_heads(config.behaviour_tasks, list(env.task_names))
     schedule = make_schedule(config.schedule, num_heads, intentional, np.random.default_rng([config.seed, 8]),
-                             **schedule_timing(config.schedule, config.action_repeat))
+                             **schedule_timing(config.schedule, config.action_repeat),
+                             **({} if subset is None else {"heads": subset}))
     # The test episodes' physics in as many threads as the learner has (a sweep's worker: 1).
     evaluator = Evaluator(make_env, num_heads, intentional, config.eval_episodes,
                           config.eval_episodes_intentional, threads=torch.get_num_threads())
