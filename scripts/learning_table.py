@@ -157,7 +157,9 @@ def plot(groups: dict, scripted: float, path: Path, at: int | None) -> None:
     ax.axhline(scripted, color="0.3", linestyle="--", linewidth=1.0, label=f"scripted pusher ({scripted:.2f})")
     first = next(iter(groups.values()))[0]["config"]
     ax.set_title(f"{first['experiment']}: {first['task_names'][first['intentional_index']]}")
-    ax.set_xlabel("environment steps")
+    repeats = {run["config"].get("action_repeat", 1) for group in groups.values() for run in group}
+    # Runs that hold each action longer count decisions: one step of every run is one update.
+    ax.set_xlabel("environment steps" if repeats == {1} else "decisions (environment steps of the agent)")
     ax.set_ylabel("test reward (mean per step)")
     ax.set_ylim(bottom=0)
     ax.grid(True, alpha=0.3)

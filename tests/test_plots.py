@@ -130,6 +130,23 @@ def test_aggregate_aligns_unfinished_runs(sweep_dir: Path) -> None:
     assert full.partial_from is None
 
 
+def test_a_run_that_holds_its_actions_longer_is_plotted_against_decisions(tmp_path: Path, monkeypatch) -> None:
+    """--action-repeat 4: its steps are decisions of 0.2 s, and its per-head figure says so."""
+    import matplotlib.figure
+
+    run = write_run(tmp_path / "k6-segment-s0", tasks=6, seed=0)
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, "action_repeat": 4}))
+    labels, supxlabel = [], matplotlib.figure.Figure.supxlabel
+    monkeypatch.setattr(matplotlib.figure.Figure, "supxlabel",
+                        lambda self, text, **kw: (labels.append(text), supxlabel(self, text, **kw))[1])
+    assert plots.load_run_data(run).action_repeat == 4
+    plots.plot_run(run)
+    assert labels == ["decisions (each held 4 x 0.05 s)"]
+    assert plots.load_run_data(write_run(tmp_path / "k1-fixed-s0", tasks=1, seed=0)).action_repeat == 1
+    assert plots.steps_label(1) == "environment steps"
+
+
 def test_plot_run_and_chosen_run(sweep_dir: Path, tmp_path: Path) -> None:
     files = plots.plot_run(sweep_dir / "k6-adaptive-s1")
     assert sorted(p.name for p in files) == ["heads-k6-adaptive-s1.pdf", "heads-k6-adaptive-s1.png"]

@@ -73,6 +73,7 @@ class RunData:
     scale: float | None = None  # the arena scale the run trained in (None: the preset's)
     env: bool = False  # an --env run (not the playroom: no scripted reference)
     composed: np.ndarray | None = None  # (E, K): composed_test_reward (--eval-compose), NaN where not tested
+    action_repeat: int = 1  # control steps per decision (--action-repeat): its steps count decisions
 
     @property
     def name(self) -> str:
@@ -141,6 +142,7 @@ def load_run_data(run_dir: str | Path) -> RunData:
         scale=scale,
         env=config.get("env") is not None,
         composed=composed,
+        action_repeat=int(config.get("action_repeat", 1)),
     )
 
 
@@ -298,6 +300,13 @@ def _reward_ylim(ax, *, unit: bool = False) -> None:
     ax.set_ylim(bottom - pad, top + pad)
 
 
+def steps_label(action_repeat: int) -> str:
+    """The x axis of a curve over training steps: decisions where an action is held longer."""
+    if action_repeat == 1:
+        return "environment steps"
+    return f"decisions (each held {action_repeat} x 0.05 s)"
+
+
 def _finish_axes(ax, any_partial: bool, fig) -> None:
     ax.set_xlabel("environment steps")
     ax.set_ylabel("test reward (mean per step)")
@@ -413,7 +422,7 @@ def plot_heads(run: RunData, out_dir: Path) -> list[Path]:
             for spine in ax.spines.values():
                 spine.set_edgecolor(INTENTIONAL_COLOUR)
                 spine.set_linewidth(1.5)
-    fig.supxlabel("environment steps", fontsize=9)
+    fig.supxlabel(steps_label(run.action_repeat), fontsize=9)
     fig.supylabel("test reward (mean per step)", fontsize=9)
     composed = "; dashed: played composed by the head's critic" if run.composed is not None else ""
     fig.suptitle(f"{run.experiment}, {run.name}: the {k} heads' test rewards (intentional head in "
