@@ -402,7 +402,7 @@ def test_behaviour_tasks_restrict_the_heads_followed_and_are_matched_by_formula(
     train(dataclasses.replace(load_run_config(run), steps=800), resume=True, progress=False)  # as config.json says
     assert acted and set(acted) <= {1, 4}
     for bad, message in (({"behaviour_tasks": "near(red, pad)"}, "not a task of this run's stream"),
-                         ({"behaviour_tasks": names[0], "schedule": "fixed"}, "goes with the segment"),
+                         ({"behaviour_tasks": names[0], "schedule": "fixed"}, "goes with the uniform, segment, composed schedules"),
                          ({"behaviour_tasks": " ; "}, "must not be empty")):
         with pytest.raises(ValueError, match=message):
             train(tiny(tmp_path / "bad", **{"schedule": "segment", **bad}), progress=False)

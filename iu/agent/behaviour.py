@@ -14,6 +14,7 @@ Each schedule (and each noise process) should get its own `np.random.Generator`,
 
 from __future__ import annotations
 
+import inspect
 from typing import Any, Callable, Sequence
 
 import numpy as np
@@ -198,9 +199,6 @@ def check_heads(heads: Sequence[int], num_heads: int, schedule: str) -> list[int
         raise ValueError(f"{schedule} schedule needs heads: distinct head indices in [0, {num_heads}), "
                          f"got {heads!r}")
     return [int(h) for h in heads]
-
-
-SUBSET_SCHEDULES = ("segment", "uniform", "composed")  # those whose draw `heads` restricts
 
 
 class Segment(Schedule):
@@ -450,6 +448,10 @@ SCHEDULES: dict[str, Callable[..., Schedule]] = {
     cls.name: cls for cls in (Fixed, RandomEpisode, SwitchOnSuccess, Uniform, Segment, Adaptive, Learned,
                                Composed)
 }
+
+
+# The schedules whose draw a `heads` subset restricts: those whose constructor takes it.
+SUBSET_SCHEDULES = tuple(name for name, cls in SCHEDULES.items() if "heads" in inspect.signature(cls).parameters)
 
 
 def check_schedule_name(name: str) -> None:

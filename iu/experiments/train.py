@@ -310,29 +310,25 @@ def schedule_timing(schedule: str, action_repeat: int) -> dict[str, int]:
 
 def behaviour_heads(behaviour_tasks: str | None, task_names: list[str]) -> list[int] | None:
     """The heads that `behaviour_tasks` (tasks separated by ';') names, in its order: each
-    matched to the stream's task of the same formula (a named compound as its expansion) or of
-    the same name (an --env's heads); None where it is None. ValueError for a task the stream
-    does not have, or one named twice."""
+    found in the stream as `find_task` finds a task (the same one, else an equivalent one: a
+    named compound by its formula), or by its name (an --env's heads); None where it is None.
+    ValueError for a task the stream does not have, or one named twice."""
     if behaviour_tasks is None:
         return None
-    from iu.tasks import parse
+    from iu.tasks import find_task
 
-    def canonical(text: str) -> str:
-        try:
-            return str(parse(text).expand())
-        except ValueError:  # not a task of the language: an --env head's name
-            return text.strip()
-
-    stream = [canonical(name) for name in task_names]
     heads = []
     for name in (t.strip() for t in behaviour_tasks.split(";") if t.strip()):
-        key = canonical(name)
-        if key not in stream:
-            raise ValueError(f"--behaviour-tasks names {name!r}, which is not a task of this run's stream "
-                             f"({'; '.join(task_names)})")
-        if stream.index(key) in heads:
+        try:
+            head = find_task(task_names, name)
+        except ValueError:  # not in the stream, or not the language's (an --env head's name)
+            if name not in task_names:
+                raise ValueError(f"--behaviour-tasks names {name!r}, which is not a task of this run's stream "
+                                 f"({'; '.join(task_names)})") from None
+            head = task_names.index(name)
+        if head in heads:
             raise ValueError(f"--behaviour-tasks names {name!r} twice")
-        heads.append(stream.index(key))
+        heads.append(head)
     return heads
 
 
