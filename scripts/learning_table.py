@@ -143,6 +143,19 @@ def plot(groups: dict, scripted: float, path: Path, at: int | None) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    fig = curves_figure(groups, scripted, at)
+    fig.savefig(path)
+    fig.savefig(path.with_suffix(".pdf"))
+    plt.close(fig)
+
+
+def curves_figure(groups: dict, scripted: float, at: int | None):
+    """The intentional task's test reward of each (variant, tasks) group: the mean over seeds, a
+    min-max band, and the scripted pusher's level."""
+    import matplotlib.pyplot as plt
+
+    from iu.experiments import plots
+
     fig, ax = plt.subplots(figsize=(7.0, 4.4), dpi=150)
     for n, ((variant, tasks), group) in enumerate(sorted(groups.items())):
         steps = sorted(set.intersection(*({row["step"] for row in run["rows"]} for run in group)))
@@ -157,17 +170,14 @@ def plot(groups: dict, scripted: float, path: Path, at: int | None) -> None:
     ax.axhline(scripted, color="0.3", linestyle="--", linewidth=1.0, label=f"scripted pusher ({scripted:.2f})")
     first = next(iter(groups.values()))[0]["config"]
     ax.set_title(f"{first['experiment']}: {first['task_names'][first['intentional_index']]}")
-    repeats = {run["config"].get("action_repeat", 1) for group in groups.values() for run in group}
-    # Runs that hold each action longer count decisions: one step of every run is one update.
-    ax.set_xlabel("environment steps" if repeats == {1} else "decisions (environment steps of the agent)")
+    ax.set_xlabel(plots.steps_label(*(run["config"].get("action_repeat", 1)
+                                      for group in groups.values() for run in group)))
     ax.set_ylabel("test reward (mean per step)")
-    ax.set_ylim(bottom=0)
+    plots.reward_ylim(ax)  # from a little below 0: a run that stays at 0 shows above the axis
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=7, frameon=False, loc="center left")
     fig.tight_layout()
-    fig.savefig(path)
-    fig.savefig(path.with_suffix(".pdf"))
-    plt.close(fig)
+    return fig
 
 
 if __name__ == "__main__":

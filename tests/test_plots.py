@@ -145,6 +145,17 @@ def test_a_run_that_holds_its_actions_longer_is_plotted_against_decisions(tmp_pa
     assert labels == ["decisions (each held 4 x 0.05 s)"]
     assert plots.load_run_data(write_run(tmp_path / "k1-fixed-s0", tasks=1, seed=0)).action_repeat == 1
     assert plots.steps_label(1) == "environment steps"
+    assert plots.steps_label(4, 4) == "decisions (each held 4 x 0.05 s)"
+    assert plots.steps_label(1, 4) == "decisions (environment steps of the agent)"  # one update a step
+    # the intentional-task figure over the run's seeds says decisions too
+    import matplotlib.axes
+
+    xlabels, set_xlabel = [], matplotlib.axes.Axes.set_xlabel
+    monkeypatch.setattr(matplotlib.axes.Axes, "set_xlabel",
+                        lambda self, text, **kw: (xlabels.append(text), set_xlabel(self, text, **kw))[1])
+    data = plots.load_run_data(run)
+    plots.plot_intentional([data], tmp_path / "figs", data.schedule)
+    assert xlabels == ["decisions (each held 4 x 0.05 s)"]
 
 
 def test_plot_run_and_chosen_run(sweep_dir: Path, tmp_path: Path) -> None:
@@ -247,7 +258,7 @@ def test_reward_axis_range(values, unit, top) -> None:
 
     fig, ax = plt.subplots()
     ax.plot(range(len(values)), values)
-    plots._reward_ylim(ax, unit=unit)
+    plots.reward_ylim(ax, unit=unit)
     low, high = ax.get_ylim()
     plt.close(fig)
     assert low < 0.0 <= min(values)

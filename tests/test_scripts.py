@@ -95,6 +95,23 @@ def test_learning_table_averages_the_last_three_evaluations_over_seeds(tmp_path:
     assert "no such run folder" in capsys.readouterr().err
 
 
+def test_learning_curves_show_a_run_at_zero_and_name_decisions(tmp_path: Path) -> None:
+    """A run that never leaves 0 draws above the x axis, not on it; runs that hold each action 4
+    steps are plotted against decisions."""
+    module = runpy.run_path(str(SCRIPTS / "learning_table.py"))
+    zero = _study_run(tmp_path / "ddpg-k1-s0", [0.0, 0.0, 0.0], seed=0)
+    some = _study_run(tmp_path / "mine-k2-s0", [0.0, 0.1, 0.2], seed=0)
+    for run in (zero, some):
+        config = json.loads((run / "config.json").read_text())
+        (run / "config.json").write_text(json.dumps({**config, "action_repeat": 4}))
+    groups = {("ddpg", 1): [module["load"](zero)], ("mine", 2): [module["load"](some)]}
+    fig = module["curves_figure"](groups, 0.5, None)
+    ax = fig.axes[0]
+    bottom, top = ax.get_ylim()
+    assert bottom < 0.0 and top >= 0.5
+    assert ax.get_xlabel() == "decisions (each held 4 x 0.05 s)"
+
+
 def test_learning_table_names_a_sweep_run_by_the_preset_its_values_are(tmp_path: Path) -> None:
     """A run inside an `iu sweep` folder is labelled by the preset whose values its agent has,
     whatever preset it recorded; an agent that no preset matches, by its sweep folder."""

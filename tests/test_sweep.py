@@ -90,6 +90,42 @@ def test_plan(tmp_path: Path) -> None:
     assert SweepConfig().resolved().workers == os.cpu_count()
 
 
+def test_plan_behaviour_tasks_and_action_repeat(tmp_path: Path) -> None:
+    """--behaviour-tasks: each run follows the part of the list that its stream holds, in the
+    list's order; --action-repeat goes to every run, and its episodes count decisions."""
+    config = SweepConfig(experiment="fig5-left", seeds=1, schedules=["segment", "uniform"], out=str(tmp_path),
+                         behaviour_tasks="near(red, pad); gather_to_pad", action_repeat=4, eval_every=150)
+    runs = plan(config)
+    assert [(r.tasks, r.schedule, r.behaviour_tasks) for r in runs] == [
+        (1, "segment", "gather_to_pad"), (7, "segment", "near(red, pad);gather_to_pad"),
+        (43, "segment", "near(red, pad);gather_to_pad"), (1, "uniform", "gather_to_pad"),
+        (7, "uniform", "near(red, pad);gather_to_pad"), (43, "uniform", "near(red, pad);gather_to_pad")]
+    assert {r.action_repeat for r in runs} == {4} and {r.eval_every for r in runs} == {150}
+    assert {r.behaviour_tasks for r in plan(SweepConfig(experiment="fig5-left", seeds=1))} == {None}
+    # the formula of a named compound finds it too
+    runs = plan(SweepConfig(experiment="fig5-left", seeds=1, tasks=[1], schedules=["segment"],
+                            behaviour_tasks="near(red,pad) & near(blue,pad) & near(green,pad)"))
+    assert runs[0].behaviour_tasks == "near(red,pad) & near(blue,pad) & near(green,pad)"
+
+
+@pytest.mark.parametrize("fields, message", [
+    ({"behaviour_tasks": "gather_to_pad"}, "goes with the uniform, segment, composed schedules, not fixed"),
+    ({"behaviour_tasks": " ; ", "schedules": ["segment"]}, "must not be empty"),
+    ({"behaviour_tasks": "near(red, blue)", "schedules": ["segment"], "tasks": [1, 7]},
+     "none of the compared streams has"),
+    ({"behaviour_tasks": "near(red, pad)", "schedules": ["segment"], "tasks": [1, 7]},
+     "the 1-task stream holds none of"),
+    ({"behaviour_tasks": "near(red,", "schedules": ["segment"]}, "is not a task"),
+    ({"action_repeat": 3}, "divides the episode's 200 control steps"),
+    ({"action_repeat": 0}, "action_repeat"),
+    ({"action_repeat": 4, "eval_every": 175}, r"multiple of the episode length \(50\)"),
+])
+def test_bad_behaviour_or_repeat(tmp_path: Path, fields: dict, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        run_sweep(small(tmp_path, **{"experiment": "fig5-left", **fields}), progress=False, train_fn=fake_train)
+    assert not calls(tmp_path)
+
+
 @pytest.mark.parametrize("native", [True, False])
 def test_a_sweep_resolves_one_precision_for_all_its_runs(tmp_path: Path, monkeypatch, native: bool) -> None:
     """precision "auto": the precision of the sweep's largest task count for every run (K = 1
@@ -312,6 +348,11 @@ def test_cli_arguments(tmp_path: Path) -> None:
     assert config.eval_compose == 10
     assert config.ray == "local" and config.out == str(tmp_path)
     assert config.agent.warmup == 10 and config.agent.batch_size == 8
+    assert (config.behaviour_tasks, config.action_repeat) == (None, 1)
+    config = sweep_module.config_from_args(p.parse_args(
+        ["sweep", "--experiment", "fig5-left", "--schedule", "segment", "--action-repeat", "4",
+         "--behaviour-tasks", "near(red, pad);gather_to_pad"]))
+    assert (config.behaviour_tasks, config.action_repeat) == ("near(red, pad);gather_to_pad", 4)
     config = sweep_module.config_from_args(p.parse_args(["sweep", "--full", "--ray", "auto"]))
     assert config.steps == 1_000_000 and config.ray == "auto" and config.agent is None
     assert config.tasks is None and config.schedules == ["fixed"] and config.seeds == 3 and config.eval_compose == 0
@@ -328,7 +369,8 @@ def test_cli_arguments(tmp_path: Path) -> None:
             sweep_module.main(p.parse_args(["sweep", *argv, "--out", str(tmp_path)]))
     help_text = sub.choices["sweep"].format_help()
     for flag in ("--experiment", "--seeds", "--tasks", "--schedule", "--steps", "--full", "--workers",
-                 "--ray", "--out", "--eval-every", "--eval-episodes", "--warmup", "iu plot"):
+                 "--ray", "--out", "--eval-every", "--eval-episodes", "--warmup", "iu plot",
+                 "--behaviour-tasks", "--action-repeat"):
         assert flag in help_text
 
 
@@ -456,6 +498,8 @@ def test_a_run_from_before_the_learning_options_is_the_same_run(tmp_path: Path) 
     config = json.loads(path.read_text())
     for field in ("n_step", "target_clip", "twin_critics", "obs_norm", "exploration", "epsilon", "learner"):
         config["agent"].pop(field, None)
+    for field in ("action_repeat", "behaviour_tasks", "observe"):  # run fields that came later
+        config.pop(field)
     path.write_text(json.dumps(config))
     run_sweep(small(tmp_path, tasks=[1], seeds=1, steps=600), progress=False, train_fn=fake_train)
     assert [c["run"] for c in calls(tmp_path)] == ["k1-fixed-s0", "k1-fixed-s0"]

@@ -286,7 +286,7 @@ MIN_REWARD_SPAN = 0.05
 blown up to fill a panel."""
 
 
-def _reward_ylim(ax, *, unit: bool = False) -> None:
+def reward_ylim(ax, *, unit: bool = False) -> None:
     """From 0 (or below, for negative rewards) to the data's top, at least MIN_REWARD_SPAN;
     `unit`: [0, 1] when the data lies in it (the per-head panels, so they compare at a glance)."""
     lo, hi = ax.dataLim.intervaly
@@ -300,18 +300,22 @@ def _reward_ylim(ax, *, unit: bool = False) -> None:
     ax.set_ylim(bottom - pad, top + pad)
 
 
-def steps_label(action_repeat: int) -> str:
-    """The x axis of a curve over training steps: decisions where an action is held longer."""
-    if action_repeat == 1:
+def steps_label(*action_repeats: int) -> str:
+    """The x axis of curves over training steps of runs that hold each action these numbers of
+    control steps: decisions where an action is held longer."""
+    repeats = set(action_repeats)
+    if repeats == {1}:
         return "environment steps"
-    return f"decisions (each held {action_repeat} x 0.05 s)"
+    if len(repeats) == 1:
+        return f"decisions (each held {repeats.pop()} x 0.05 s)"
+    return "decisions (environment steps of the agent)"  # one step of every run is one update
 
 
-def _finish_axes(ax, any_partial: bool, fig) -> None:
-    ax.set_xlabel("environment steps")
+def _finish_axes(ax, any_partial: bool, fig, runs: list[RunData]) -> None:
+    ax.set_xlabel(steps_label(*(run.action_repeat for run in runs)))
     ax.set_ylabel("test reward (mean per step)")
     ax.xaxis.set_major_formatter(_steps_formatter())
-    _reward_ylim(ax)
+    reward_ylim(ax)
     ax.grid(True, alpha=0.3)
     ax.legend(loc="best", fontsize=8, frameon=False)
     note = "mean over seeds; band: min to max over seeds"
@@ -353,7 +357,7 @@ def plot_intentional(runs: list[RunData], out_dir: Path, schedule: str, referenc
     if schedule != "fixed":
         title += f" (schedule {schedule})"
     ax.set_title(title)
-    _finish_axes(ax, any_partial, fig)
+    _finish_axes(ax, any_partial, fig, [run for group in groups.values() for run in group])
     return _save(fig, out_dir, f"intentional-{schedule}")
 
 
@@ -383,7 +387,7 @@ def plot_schedules(runs: list[RunData], out_dir: Path, reference=None) -> list[P
     _draw_reference(ax, reference)
     ax.set_title(f"{runs[0].experiment}: {runs[0].intentional_task}, "
                  f"{curve_label(tasks)}: behaviour schedules")
-    _finish_axes(ax, any_partial, fig)
+    _finish_axes(ax, any_partial, fig, [r for r in runs if r.tasks == tasks])
     return _save(fig, out_dir, f"schedules-k{tasks}")
 
 
@@ -409,7 +413,7 @@ def plot_heads(run: RunData, out_dir: Path) -> list[Path]:
                 tested = np.isfinite(run.composed[:, i])
                 ax.plot(run.step[tested], run.composed[tested, i], color=colour, linestyle="--", linewidth=1.0,
                         alpha=0.8, marker="o" if tested.sum() == 1 else None, markersize=3)
-            _reward_ylim(ax, unit=True)
+            reward_ylim(ax, unit=True)
         if i + cols >= k:  # the lowest panel of its column carries the step labels
             ax.xaxis.set_tick_params(labelbottom=True)
         ax.set_title(run.task_names[i] + (" (intentional)" if intentional else ""), fontsize=7,

@@ -97,6 +97,14 @@ class SweepConfig:
     """At each evaluation, also test every head composed from all heads by its critic, a choice
     every this many steps (`TrainConfig.eval_compose`; 0: not tested). How runs are tested, not
     what they learn: the sweep's value replaces a run's own when the sweep continues it."""
+    behaviour_tasks: str | None = None
+    """Tasks separated by ';' whose heads the segment, uniform and composed schedules draw from
+    (as `iu train --behaviour-tasks`); each run follows those of them that its stream holds, so
+    that one list serves every task count (fig5-left's 7 pad tasks: the 1-task run follows
+    gather_to_pad, the 7- and 43-task runs all 7). Default: every head."""
+    action_repeat: int = 1
+    """Control steps (0.05 s each) that the playroom holds each action for (as `iu train
+    --action-repeat`); steps and eval_every then count decisions, 200 / action_repeat an episode."""
     save_replay: bool = True
     """Keep the replay buffer in checkpoints (an exact resume; large for long runs)."""
     workers: int | None = None
@@ -193,6 +201,30 @@ class SweepConfig:
         if len(set(self.schedules)) != len(self.schedules):
             raise ValueError(f"schedules lists a schedule twice: {self.schedules}")
         episode = _episode_steps()
+        if _not_int(self.action_repeat) or self.action_repeat < 1 or episode % self.action_repeat:
+            raise ValueError(f"action_repeat must be a whole number >= 1 that divides the episode's {episode} "
+                             f"control steps, got {self.action_repeat!r}")
+        if self.env is not None and self.action_repeat != 1:
+            raise ValueError("--action-repeat is a playroom option; it does not apply with --env")
+        episode //= self.action_repeat  # decisions
+        if self.behaviour_tasks is not None:
+            from iu.experiments.train import SUBSET_SCHEDULES
+
+            if not str(self.behaviour_tasks).strip(" ;"):
+                raise ValueError("--behaviour-tasks must not be empty")
+            other = [name for name in self.schedules if name not in SUBSET_SCHEDULES]
+            if other:
+                raise ValueError(f"--behaviour-tasks goes with the {', '.join(SUBSET_SCHEDULES)} schedules, "
+                                 f"not {', '.join(other)}")
+            if self.env is None:  # every task must be in some compared stream (a typo is not skipped)
+                counts = self.tasks if self.tasks is not None else experiment.task_counts
+                largest = experiment.tasks(max(counts))
+                for name in _behaviour_names(self.behaviour_tasks):
+                    if not any(_holds(experiment.tasks(c), name) for c in counts):
+                        raise ValueError(f"--behaviour-tasks names {name!r}, which none of the compared streams "
+                                         f"has (the {max(counts)}-task stream: {'; '.join(largest)})")
+                for count in counts:
+                    stream_behaviour(self.behaviour_tasks, experiment.tasks(count))
         if _not_int(self.steps):
             raise ValueError(f"steps must be a positive integer, got {self.steps!r}")
         from iu.agent import AgentConfig
@@ -251,6 +283,37 @@ def _episode_steps() -> int:
         return EPISODE_STEPS
 
 
+def _behaviour_names(behaviour_tasks: str) -> list[str]:
+    return [t.strip() for t in behaviour_tasks.split(";") if t.strip()]
+
+
+def _holds(stream: list[str], name: str) -> bool:
+    """Whether `stream` has the task `name` (or an equivalent one); ValueError if it is no task."""
+    from iu.tasks import find_task, parse
+
+    try:
+        parse(name)
+    except ValueError as exc:
+        raise ValueError(f"--behaviour-tasks: {name!r} is not a task: {exc}") from None
+    try:
+        find_task(stream, name)
+    except ValueError:
+        return False
+    return True
+
+
+def stream_behaviour(behaviour_tasks: str | None, stream: list[str]) -> str | None:
+    """The part of `behaviour_tasks` (tasks separated by ';') that `stream` holds, in its order,
+    as a run's --behaviour-tasks; None where it is None. ValueError if the stream holds none."""
+    if behaviour_tasks is None:
+        return None
+    held = [name for name in _behaviour_names(behaviour_tasks) if _holds(stream, name)]
+    if not held:
+        raise ValueError(f"the {len(stream)}-task stream holds none of --behaviour-tasks {behaviour_tasks!r}; "
+                         f"compare only the streams that do (--tasks)")
+    return ";".join(held)
+
+
 def run_name(tasks: int, schedule: str, seed: int) -> str:
     """The run folder's name inside a sweep folder: k<K>-<schedule>-s<seed>."""
     return f"k{tasks}-{schedule}-s{seed}"
@@ -283,7 +346,7 @@ def plan(config: SweepConfig) -> list["TrainConfig"]:
                         eval_episodes=config.eval_episodes,
                         eval_episodes_intentional=config.eval_episodes_intentional,
                         eval_compose=config.eval_compose, schedule=schedule, save_replay=config.save_replay,
-                        threads=threads, agent=agent).resolved())
+                        behaviour_tasks=config.behaviour_tasks, threads=threads, agent=agent).resolved())
                 continue
             for count in config.tasks:
                 runs.append(TrainConfig(
@@ -297,6 +360,9 @@ def plan(config: SweepConfig) -> list["TrainConfig"]:
                     eval_episodes_intentional=config.eval_episodes_intentional,
                     eval_compose=config.eval_compose,
                     schedule=schedule,
+                    behaviour_tasks=stream_behaviour(config.behaviour_tasks,
+                                                     presets.get(config.experiment).tasks(count)),
+                    action_repeat=config.action_repeat,
                     save_replay=config.save_replay,
                     threads=threads,
                     agent=agent,
@@ -370,6 +436,9 @@ def _check_same_run(config: "TrainConfig") -> None:
     if not isinstance(stored, dict):
         return
     planned = json.loads(json.dumps(config.to_dict()))
+    # A run written before a run field existed was trained with that field's default.
+    defaults = json.loads(json.dumps(type(config)().to_dict()))
+    stored = {**{k: v for k, v in defaults.items() if k not in stored and k != "agent"}, **stored}
     if isinstance(stored.get("agent"), dict):
         # A run written before an agent field existed was trained with that field's value in its
         # preset (before presets, the paper agent's), and before the learner field, with the fast
@@ -924,7 +993,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--full", action="store_true",
                    help="train every run for the preset's full budget (1M steps)")
     p.add_argument("--eval-every", type=int, default=5_000, metavar="S",
-                   help="steps between evaluations and checkpoints, a multiple of 200 (default 5000)")
+                   help="steps between evaluations and checkpoints, a multiple of the episode: 200 steps, "
+                   "200/N decisions with --action-repeat N (default 5000)")
     p.add_argument("--eval-episodes", type=int, default=10, metavar="N",
                    help="test episodes per unintentional head at each evaluation (default 10)")
     p.add_argument("--eval-episodes-intentional", type=int, default=50, metavar="N",
@@ -932,6 +1002,13 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--eval-compose", type=int, default=0, metavar="STEPS",
                    help="also test every head composed from all heads: its critic picks the acting head "
                    "every STEPS steps (default 0: not tested)")
+    p.add_argument("--behaviour-tasks", default=None, metavar="T;T;...",
+                   help="tasks separated by \";\" whose heads the segment, uniform and composed schedules "
+                   "draw from (as iu train --behaviour-tasks); each run follows those of them its stream "
+                   "holds (default: every head)")
+    p.add_argument("--action-repeat", type=int, default=1, metavar="N",
+                   help="control steps (0.05 s) the playroom holds each action for (as iu train "
+                   "--action-repeat); --steps and --eval-every then count decisions (default 1)")
     p.add_argument("--no-save-replay", dest="save_replay", action="store_false",
                    help="leave the replay buffer out of checkpoints (smaller; a resume is then not exact)")
     p.add_argument("--workers", type=int, default=None, metavar="W",
@@ -983,6 +1060,8 @@ def config_from_args(args: argparse.Namespace) -> SweepConfig:
         eval_episodes=args.eval_episodes,
         eval_episodes_intentional=args.eval_episodes_intentional,
         eval_compose=args.eval_compose,
+        behaviour_tasks=args.behaviour_tasks,
+        action_repeat=args.action_repeat,
         save_replay=args.save_replay,
         workers=args.workers,
         ray=args.ray,
@@ -1010,7 +1089,7 @@ def main(args: argparse.Namespace) -> int:
         "this process" if config.workers == 1 else f"{min(config.workers, len(runs))} worker processes")
     print(f"sweep {config.env or config.experiment}: {_count(len(runs), 'run')} ({_count(len(config.tasks), 'task count')}"
           f" x {_count(len(config.schedules), 'schedule')} x {_count(config.seeds, 'seed')}, "
-          f"{config.steps} steps each) in {config.out}, on {where}")
+          f"{config.steps} {'steps' if config.action_repeat == 1 else 'decisions'} each) in {config.out}, on {where}")
     try:
         out = run_sweep(config, progress=not args.quiet)
     except SweepFailed as exc:
