@@ -387,7 +387,11 @@ def test_cli_main_exit_codes(tmp_path: Path, monkeypatch, capsys) -> None:
     assert "k6-fixed-s0" in err and "boom" in err
     monkeypatch.delenv("FAKE_FAIL")
     assert sweep_module.main(p.parse_args(argv)) == 0
-    assert f"sweep folder: {tmp_path}" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert f"sweep folder: {tmp_path}" in out
+    assert "2 runs (2 task counts x 1 schedule x 1 seed, 400 steps each)" in out and "on this process" in out
+    assert (sweep_module._count(1, "worker process"), sweep_module._count(2, "worker process")) == \
+        ("1 worker process", "2 worker processes")
     assert [c["run"] for c in calls(tmp_path)] == ["k1-fixed-s0", "k6-fixed-s0", "k6-fixed-s0"]
 
 

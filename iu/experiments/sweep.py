@@ -1078,7 +1078,7 @@ def config_from_args(args: argparse.Namespace) -> SweepConfig:
 
 
 def _count(n: int, noun: str) -> str:
-    return f"{n} {noun}" + ("" if n == 1 else "s")
+    return f"{n} {noun}" + ("" if n == 1 else "es" if noun.endswith("s") else "s")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -1086,7 +1086,7 @@ def main(args: argparse.Namespace) -> int:
     config = config_from_args(args).resolved()
     runs = plan(config)
     where = f"Ray ({config.ray})" if config.ray else (
-        "this process" if config.workers == 1 else f"{min(config.workers, len(runs))} worker processes")
+        "this process" if config.workers == 1 else _count(min(config.workers, len(runs)), "worker process"))
     print(f"sweep {config.env or config.experiment}: {_count(len(runs), 'run')} ({_count(len(config.tasks), 'task count')}"
           f" x {_count(len(config.schedules), 'schedule')} x {_count(config.seeds, 'seed')}, "
           f"{config.steps} {'steps' if config.action_repeat == 1 else 'decisions'} each) in {config.out}, on {where}")
