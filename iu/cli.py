@@ -75,8 +75,9 @@ def _cmd_eval(args: argparse.Namespace) -> int:
         return _cmd_eval_scripted(args)
     if args.run is None:
         raise ValueError("give a run folder (iu eval DIR), or --scripted --experiment NAME")
-    if args.experiment or args.task:
-        raise ValueError("--experiment and --task go with --scripted; a run folder's heads are its own")
+    if args.experiment or args.task or args.action_repeat is not None:
+        raise ValueError("--experiment, --task and --action-repeat go with --scripted; a run folder's heads "
+                         "and playroom are its own")
     _check_compose(args)
     run = load_run(args.run)
     evaluator = Evaluator(run.make_env, len(run.task_names), run.intentional_index,
@@ -107,8 +108,8 @@ def _cmd_eval_scripted(args: argparse.Namespace) -> int:
 
     import torch
 
-    experiment, task, scale = args.experiment, args.task, None
-    if args.run is not None:  # the run's scene and intentional task, unless given
+    experiment, task, scale, repeat = args.experiment, args.task, None, args.action_repeat
+    if args.run is not None:  # the run's scene, intentional task and decision interval, unless given
         from iu.experiments.train import load_run_config
 
         config = load_run_config(args.run)
@@ -116,14 +117,16 @@ def _cmd_eval_scripted(args: argparse.Namespace) -> int:
             raise ValueError(f"--scripted is the playroom's pusher; {args.run} trains on --env {config.env}")
         config = config.resolved()
         experiment, task, scale = experiment or config.experiment, task or config.intentional, config.scale
+        repeat = repeat if repeat is not None else config.action_repeat
     if experiment is None:
         raise ValueError("--scripted needs --experiment NAME (or a run folder)")
     level = scripted_level(experiment, task, args.intentional_episodes, args.seed, scale,
-                           threads=torch.get_num_threads())
+                           threads=torch.get_num_threads(), action_repeat=1 if repeat is None else repeat)
     if args.json:
         print(json.dumps({"scripted": True, **dataclasses.asdict(level)}, indent=2))
         return 0
-    print(f"# scripted pusher, {level.experiment}, {level.episodes} test episodes (seed {level.seed})")
+    every = "" if level.action_repeat == 1 else f", deciding every {level.action_repeat} x 0.05 s"
+    print(f"# scripted pusher, {level.experiment}, {level.episodes} test episodes (seed {level.seed}){every}")
     print(f"{'task':<{len(level.task) + 2}} {'test_reward':>11} {'success':>8}")
     print(f"{level.task:<{len(level.task) + 2}} {level.reward:>11.3f} {level.success:>8.2f}")
     return 0
@@ -190,6 +193,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, list[str], list[str]]:
                    "task; its test episodes are those of the intentional head")
     p.add_argument("--experiment", help="with --scripted: the preset whose scene to use")
     p.add_argument("--task", help="with --scripted: the task (default the preset's intentional task)")
+    p.add_argument("--action-repeat", type=int, metavar="N",
+                   help="with --scripted: the pusher decides every N x 0.05 s, as an agent trained with "
+                   "--action-repeat N (default: the run folder's, else 1)")
     p.add_argument("--episodes", type=int, default=10, help="test episodes per head (default 10)")
     p.add_argument("--intentional-episodes", type=int, default=50,
                    help="test episodes of the intentional head (default 50)")

@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("runs", nargs="+", type=Path, help="run folders <variant>-k<tasks>-s<seed>")
     p.add_argument("--at", type=int, help="the budget in environment steps (default: the largest every run reached)")
     p.add_argument("--scripted", type=float, default=None,
-                   help="the scripted pusher's level (default: iu eval --scripted on the runs' experiment)")
+                   help="the scripted pusher's level (default: iu eval --scripted on the runs' experiment, deciding as often as the runs do)")
     p.add_argument("--out", type=Path, help="also write the table to this file")
     p.add_argument("--plot", type=Path, help="also draw the learning curves into this PNG (and a PDF beside it)")
     args = p.parse_args(argv)
@@ -115,8 +115,10 @@ def main(argv: list[str] | None = None) -> int:
     if scripted is None:
         from iu.experiments.scripted import scripted_level
 
-        first = runs[0]["config"]
-        scripted = scripted_level(first["experiment"], first["task_names"][first["intentional_index"]]).reward
+        first = runs[0]["config"]  # the pusher deciding as often as the runs do (where they all agree)
+        repeats = {run["config"].get("action_repeat", 1) for run in runs}
+        scripted = scripted_level(first["experiment"], first["task_names"][first["intentional_index"]],
+                                  scale=first.get("scale"), action_repeat=repeats.pop() if len(repeats) == 1 else 1).reward
     groups = defaultdict(list)
     for run in runs:
         groups[(run["variant"], run["tasks"])].append(run)

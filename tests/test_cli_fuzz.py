@@ -22,7 +22,7 @@ FLAGS = {
     "train": ["--experiment", "--tasks", "--task-list", "--intentional", "--seed", "--steps", "--out", "--eval-every",
               "--threads", "--scale", "--tau", "--batch-size", "--n-step", "--learner", "--twin-critics",
               "--precision", "--device", "--resume", "--full", "--schedule", "--epsilon"],
-    "eval": ["--episodes", "--intentional-episodes", "--seed", "--json", "--scripted", "--experiment", "--task"],
+    "eval": ["--episodes", "--intentional-episodes", "--seed", "--json", "--scripted", "--experiment", "--task", "--action-repeat"],
     "video": ["--task", "--strip", "--out", "--seed", "--camera"],
     "tasks": ["--blocks", "--pad", "--kind"],
     "sweep": ["--experiment", "--seeds", "--tasks", "--schedule", "--steps", "--workers", "--out", "--ray",

@@ -66,3 +66,28 @@ def test_iu_eval_scripted(capsys):
     assert main(["eval"]) == 2
     assert main(["eval", "--scripted", "--experiment", "fig3-left", "--task", "west(red, blue)"]) == 2
     assert "west(red, blue)" in capsys.readouterr().err
+
+
+def test_deciding_every_0_2_s_it_still_gathers_less(tmp_path, capsys):
+    """--action-repeat 4: the pusher holds each action 0.2 s, in 50-decision episodes of the same
+    scenes; it still solves the task, less well than deciding every 0.05 s. `iu eval --scripted
+    RUN` decides as the run does."""
+    from iu.experiments.train import TrainConfig
+
+    fine, coarse = scripted_level("fig3-left", episodes=5), scripted_level("fig3-left", episodes=5, action_repeat=4)
+    assert coarse.action_repeat == 4 and fine.action_repeat == 1
+    assert 0.3 < coarse.reward < fine.reward
+    with pytest.raises(ValueError, match="divides the episode"):
+        scripted_level("fig3-left", episodes=1, action_repeat=3)
+    run = tmp_path / "run"
+    run.mkdir()
+    config = TrainConfig(experiment="fig3-left", tasks=1, action_repeat=4, out=str(run)).resolved()
+    (run / "config.json").write_text(json.dumps({**config.to_dict(), "task_names": config.stream(),
+                                                 "intentional_index": 0}))
+    assert main(["eval", str(run), "--scripted", "--intentional-episodes", "5", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["action_repeat"] == 4 and out["reward"] == pytest.approx(coarse.reward)
+    assert main(["eval", str(run), "--scripted", "--intentional-episodes", "5", "--action-repeat", "1"]) == 0
+    assert f"{fine.reward:.3f}" in capsys.readouterr().out
+    assert main(["eval", str(run), "--action-repeat", "2"]) == 2
+    assert "go with --scripted" in capsys.readouterr().err

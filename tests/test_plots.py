@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import json
 from pathlib import Path
 
@@ -145,6 +146,11 @@ def test_a_run_that_holds_its_actions_longer_is_plotted_against_decisions(tmp_pa
     assert labels == ["decisions (each held 4 x 0.05 s)"]
     assert plots.load_run_data(write_run(tmp_path / "k1-fixed-s0", tasks=1, seed=0)).action_repeat == 1
     assert plots.steps_label(1) == "environment steps"
+    for bad in (None, 0, "4", True):  # a mangled config.json: a clear error, not a TypeError
+        (run / "config.json").write_text(json.dumps({**config, "action_repeat": bad}))
+        with pytest.raises(ValueError, match="action_repeat must be a whole number >= 1"):
+            plots.load_run_data(run)
+    (run / "config.json").write_text(json.dumps({**config, "action_repeat": 4}))
     assert plots.steps_label(4, 4) == "decisions (each held 4 x 0.05 s)"
     assert plots.steps_label(1, 4) == "decisions (environment steps of the agent)"  # one update a step
     # the intentional-task figure over the run's seeds says decisions too
@@ -191,6 +197,15 @@ def test_intentional_figures_carry_the_scripted_level(sweep_dir: Path, tmp_path:
         assert [(y, label) for y, _, label in lines] == [(0.862, "scripted pusher (0.86, 50 episodes)")]
     plots.plot_schedules(runs, tmp_path)  # no reference: no line
     assert drawn["schedules-k6"] == []
+    coarse = ScriptedLevel("fig3-left", "near(red, blue)", 0.5, 0.9, 50, 0, action_repeat=4)
+    plots.plot_intentional(runs, tmp_path, "fixed", coarse)
+    assert [label for _, _, label in drawn["intentional-fixed"]] == \
+        ["scripted pusher (0.50, 50 episodes, deciding every 4 x 0.05 s)"]
+    # a run that decides every 0.2 s is compared with the pusher deciding as often
+    asked = []
+    monkeypatch.setattr(plots, "_scripted_reference", lambda *a: asked.append(a))
+    plots.scripted_reference(dataclasses.replace(runs[0], action_repeat=4))
+    assert asked == [("fig3-left", "near(red, blue)", None, 4)]
 
 
 def test_single_schedule_sweep_has_no_comparison(tmp_path: Path) -> None:

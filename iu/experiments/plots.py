@@ -127,6 +127,9 @@ def load_run_data(run_dir: str | Path) -> RunData:
     scale = config.get("scale")
     if scale is not None and (isinstance(scale, bool) or not isinstance(scale, (int, float))):
         raise ValueError(f"{run_dir / CONFIG_NAME}: scale must be a number, got {scale!r}")
+    repeat = config.get("action_repeat", 1)  # absent: a run from before --action-repeat, which held none
+    if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
+        raise ValueError(f"{run_dir / CONFIG_NAME}: action_repeat must be a whole number >= 1, got {repeat!r}")
     return RunData(
         path=run_dir,
         experiment=config.get("env") or config["experiment"],
@@ -142,7 +145,7 @@ def load_run_data(run_dir: str | Path) -> RunData:
         scale=scale,
         env=config.get("env") is not None,
         composed=composed,
-        action_repeat=int(config.get("action_repeat", 1)),
+        action_repeat=repeat,
     )
 
 
@@ -326,18 +329,19 @@ def _finish_axes(ax, any_partial: bool, fig, runs: list[RunData]) -> None:
 
 def scripted_reference(run: RunData):
     """The scripted pusher's level (`iu.experiments.scripted`) on a run's intentional task in
-    its scene, or None where the pusher does not solve that task (or the run is not the playroom's)."""
+    its scene, deciding as often as the run does (its --action-repeat), or None where the pusher
+    does not solve that task (or the run is not the playroom's)."""
     if run.env:
         return None
-    return _scripted_reference(run.experiment, run.intentional_task, run.scale)
+    return _scripted_reference(run.experiment, run.intentional_task, run.scale, run.action_repeat)
 
 
 @functools.lru_cache(maxsize=32)
-def _scripted_reference(experiment: str, task: str, scale: float | None):
+def _scripted_reference(experiment: str, task: str, scale: float | None, action_repeat: int = 1):
     from iu.experiments.scripted import scripted_level
 
     try:
-        return scripted_level(experiment, task, scale=scale)
+        return scripted_level(experiment, task, scale=scale, action_repeat=action_repeat)
     except ValueError:
         return None
 
@@ -364,8 +368,9 @@ def plot_intentional(runs: list[RunData], out_dir: Path, schedule: str, referenc
 def _draw_reference(ax, reference) -> None:
     """The scripted pusher's level (a `ScriptedLevel`, or None: nothing) as a dashed line."""
     if reference is not None:
+        every = "" if reference.action_repeat == 1 else f", deciding every {reference.action_repeat} x 0.05 s"
         ax.axhline(reference.reward, color="0.3", linestyle="--", linewidth=1.0,
-                   label=f"scripted pusher ({reference.reward:.2f}, {reference.episodes} episodes)")
+                   label=f"scripted pusher ({reference.reward:.2f}, {reference.episodes} episodes{every})")
 
 
 def plot_schedules(runs: list[RunData], out_dir: Path, reference=None) -> list[Path]:

@@ -22,15 +22,22 @@ class ScriptedLevel:
     success: float
     episodes: int
     seed: int
+    action_repeat: int = 1
+    """Control steps (0.05 s) the pusher held each action for: it decided every action_repeat x 0.05 s."""
 
 
 def scripted_level(experiment: str, task: str | None = None, episodes: int = 50, seed: int = EVAL_SEED,
-                   scale: float | None = None, threads: int = 1) -> ScriptedLevel:
+                   scale: float | None = None, threads: int = 1, action_repeat: int = 1) -> ScriptedLevel:
     """Run the scripted pusher (`iu.playroom.scripted`) on `task` (default the preset's
     intentional task) in `episodes` test episodes of the preset's scene, seeded as
-    `Evaluator.run(seed=seed)` seeds an agent's. ValueError for a task it cannot solve."""
-    from iu.playroom import PlayroomEnv
+    `Evaluator.run(seed=seed)` seeds an agent's; `action_repeat`: deciding every action_repeat
+    control steps, as an agent trained with `--action-repeat` does (its reward the mean over the
+    episode's decisions). ValueError for a task it cannot solve."""
+    from iu.experiments.train import check_action_repeat
+    from iu.playroom import PlayroomEnv, SceneConfig
     from iu.playroom.scripted import ScriptedPusher, scripted_act
+
+    check_action_repeat(action_repeat)
 
     preset = presets.get(experiment)
     task = preset.intentional if task is None else task
@@ -39,10 +46,12 @@ def scripted_level(experiment: str, task: str | None = None, episodes: int = 50,
     scene_scale = preset.scale if scale is None else scale
 
     def make_env():
-        return PlayroomEnv(blocks=preset.blocks, pad=preset.pad, scale=scene_scale, tasks=[task])
+        return PlayroomEnv(blocks=preset.blocks, pad=preset.pad, scale=scene_scale, tasks=[task],
+                           control_step=SceneConfig.control_step * action_repeat,
+                           episode_steps=SceneConfig.episode_steps // action_repeat)
 
     ScriptedPusher(task, make_env().config)  # a task it cannot solve fails before any episode
     evaluator = Evaluator(make_env, 1, 0, 1, episodes, threads=threads)
     result = evaluator.run(scripted_act(evaluator, task), seed=seed)
     return ScriptedLevel(experiment, evaluator.task_names[0], float(result.reward[0]), float(result.success[0]),
-                         episodes, seed)
+                         episodes, seed, action_repeat)
