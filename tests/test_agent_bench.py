@@ -81,3 +81,5 @@ def test_masked_speed_smoke():
 
     r = measure_masked("fig5-left", 7, batch=8, seconds=0.2, rounds=2)
     assert r["masks"] == 7 and r["masked_updates_per_s"] > 0 and r["unmasked_updates_per_s"] > 0
+    r = measure_masked("fig5-left", 7, batch=8, seconds=0.2, rounds=2, preact_l2=0.01)
+    assert r["preact_l2"] == 0.01 and r["masked_updates_per_s"] > 0

@@ -124,6 +124,31 @@ def test_fast_tanh_is_tanh():
     x = z.view(1, -1).to(torch.bfloat16)  # the actor's tanh, as layer 3 of one unit
     _, h3 = kernels.actor_out_forward(x, torch.zeros(1), torch.zeros(1, 1, 1), torch.zeros(1, 1))
     torch.testing.assert_close(h3, torch.tanh(x.float()), rtol=0, atol=5e-7, equal_nan=True)
+    for threads in (1, 2):  # the elementwise pass of the shared layers, split over threads or not
+        torch.set_num_threads(threads)
+        torch.testing.assert_close(kernels.tanh(z), torch.tanh(z), rtol=0, atol=5e-7, equal_nan=True)
+    y = z.clone()
+    assert kernels.tanh(y, out=y) is y  # in place
+    torch.testing.assert_close(y, torch.tanh(z), rtol=0, atol=5e-7, equal_nan=True)
+
+
+@pytest.mark.parametrize("dtype, contiguous", [(torch.float32, True), (torch.float32, False), (torch.float64, True)])
+def test_the_shared_layers_tanh_is_torch_s_in_value_and_gradient(dtype, contiguous):
+    """networks.tanh: the kernel's on contiguous float32 CPU tensors, torch's otherwise; the same
+    values (to a few float ulps) and the same gradient, 1 - tanh^2."""
+    from iu.agent.networks import tanh
+
+    x = torch.randn(7, 300, dtype=dtype, generator=torch.Generator().manual_seed(0)) * 3
+    x = x if contiguous else x.t()
+    x.requires_grad_(True)
+    g = torch.randn(x.shape, dtype=dtype, generator=torch.Generator().manual_seed(1))
+    y = tanh(x)
+    (y * g).sum().backward()
+    ref = x.detach().clone().requires_grad_(True)
+    (torch.tanh(ref) * g).sum().backward()
+    torch.testing.assert_close(y, torch.tanh(ref), rtol=0, atol=5e-7)
+    torch.testing.assert_close(x.grad, ref.grad, rtol=0, atol=2e-6)
+    assert (type(y.grad_fn).__name__ == "_TanhBackward") == (dtype == torch.float32 and contiguous)  # the kernel's
 
 
 def test_large_actions_and_other_dtypes_take_the_torch_path():
@@ -328,3 +353,7 @@ def test_fused_kernels_name_a_bad_argument():
         kernels.actor_out_backward(g_act.transpose(1, 2), act, h3, w4)  # not contiguous
     with pytest.raises(ValueError, match="dtype must be"):
         kernels.actor_out_backward(g_act, act, h3, w4, torch.float16)
+    with pytest.raises(ValueError, match="contiguous float32"):
+        kernels.tanh(torch.zeros(4, 4).t())
+    with pytest.raises(ValueError, match="out must be"):
+        kernels.tanh(torch.zeros(4), out=torch.zeros(5))

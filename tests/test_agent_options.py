@@ -332,6 +332,11 @@ def test_preactivations_are_the_actions_before_tanh():
     torch.testing.assert_close(torch.tanh(u), actor(obs))
     with torch.no_grad():
         torch.testing.assert_close(actor.saved_preactivations(actor.forward_train(obs)[1]), u)
+    masked = make_learner(_masked(), OBS, ACT, 5, seed=0, input_masks=MASKS).state.actor
+    act, u = masked.actions_and_preactivations(obs)  # each run of heads on its mask's torso
+    torch.testing.assert_close(act, masked(obs))
+    torch.testing.assert_close(torch.tanh(u), act)
+    torch.testing.assert_close(masked.preactivations(obs), u)
 
 
 # ---------------------------------------------------------------- the learners agree

@@ -136,8 +136,7 @@ class AutogradLearner(Learner):
         a_loss = None
         if s.num_updates % cfg.actor_delay == 0:
             if cfg.preact_l2 > 0:
-                u = s.actor.preactivations(obs)
-                actions = torch.tanh(u)
+                actions, u = s.actor.actions_and_preactivations(obs)  # actions = tanh(u)
             else:
                 actions = s.actor(obs)
             q_own = s.critic(obs, actions)

@@ -265,3 +265,17 @@ void actor_out_backward(long K, long H, long A, long B, const float *g_act, cons
     SPLIT(K, nt, actor_out_backward_range(lo, hi, H, A, B, g_act, act, h3, w4, g_out, db4, dw4,
                                           g32, g16, db3))
 }
+
+/* y = tanh(x) elementwise over n values (y may be x): fast_tanh, within a few float ulps of
+ * torch's tanh, which on an AVX2 CPU took 5-8 ns a value (exp took 1.5-2.8) where this takes
+ * well under one. The shared layers of masked heads (AgentConfig.head_inputs "task") run once
+ * per input mask, so their tanh passes grow with the masks. */
+static inline __attribute__((always_inline)) void tanh_range(long lo, long hi, const float *x, float *y) {
+    for (long i = lo; i < hi; i++) y[i] = fast_tanh(x[i]);
+}
+
+void tanh_forward(long n, const float *x, float *y, int threads) {
+    const long chunks = n / 4096 + 1; /* a thread per 4096 values at most */
+    const int nt = chunks < threads ? (int)chunks : threads;
+    SPLIT(n, nt, tanh_range(lo, hi, x, y))
+}

@@ -111,6 +111,8 @@ def _build() -> ctypes.CDLL:
     lib.actor_out_forward.restype = None
     lib.actor_out_backward.argtypes = [_L, _L, _L, _L, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _I]
     lib.actor_out_backward.restype = None
+    lib.tanh_forward.argtypes = [_L, _P, _P, _I]
+    lib.tanh_forward.restype = None
     return lib
 
 
@@ -364,3 +366,16 @@ def actor_out_backward(g_act: torch.Tensor, act: torch.Tensor, h3: torch.Tensor,
                             g_out.data_ptr(), db4.data_ptr(), dw4.data_ptr(), None if bf16 else g3.data_ptr(),
                             g3.data_ptr() if bf16 else None, db3.data_ptr(), _threads(K))
     return g3, db3, dw4, db4
+
+
+def tanh(x: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """`torch.tanh(x)` for a contiguous float32 tensor, within a few float ulps of it, into `out`
+    (a new tensor, or `x` itself for in place)."""
+    if x.dtype != torch.float32 or not x.is_contiguous():
+        raise ValueError(f"x must be a contiguous float32 tensor, got {x.dtype} of strides {x.stride()}")
+    if out is None:
+        out = torch.empty_like(x)
+    elif out.shape != x.shape or out.dtype != torch.float32 or not out.is_contiguous():
+        raise ValueError("out must be a contiguous float32 tensor of x's shape")
+    _lib.tanh_forward(x.numel(), x.data_ptr(), out.data_ptr(), torch.get_num_threads())
+    return out

@@ -23,6 +23,37 @@ from iu.agent.losses import td_loss_grad
 FINAL_INIT = 3e-3
 
 
+class _Tanh(torch.autograd.Function):
+    """tanh by the C kernel (`kernels.tanh`), its backward torch's `tanh_backward`."""
+
+    @staticmethod
+    def forward(ctx, x):
+        y = kernels.tanh(x)
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    def backward(ctx, g):
+        (y,) = ctx.saved_tensors
+        return torch.ops.aten.tanh_backward(g, y)
+
+
+def tanh(x: torch.Tensor) -> torch.Tensor:
+    """`torch.tanh(x)` for the shared layers: on contiguous float32 CPU tensors the C kernel's
+    (within a few float ulps; torch's took 5-8 ns a value on an AVX2 CPU, 7x the kernel's), which
+    matters where those layers run once per input mask."""
+    if x.is_contiguous() and kernels.usable(x):
+        return _Tanh.apply(x)
+    return torch.tanh(x)
+
+
+def tanh_(x: torch.Tensor) -> torch.Tensor:
+    """`x.tanh_()` as `tanh` computes it (the fast learner's no-grad passes: the same values)."""
+    if x.is_contiguous() and kernels.usable(x):
+        return kernels.tanh(x, out=x)
+    return x.tanh_()
+
+
 def _uniform(shape: tuple[int, ...], bound: float, generator: torch.Generator | None) -> nn.Parameter:
     # Drawn on the CPU from the learner's own generator, so init is identical on every device.
     u = torch.rand(shape, generator=generator, dtype=torch.float32)
@@ -107,8 +138,8 @@ class Actor(nn.Module):
 
     def torso(self, obs: torch.Tensor) -> torch.Tensor:
         """The shared features `h2(s)`, (B, H)."""
-        h1 = torch.tanh(F.linear(obs, self.w1, self.b1))
-        return torch.tanh(F.linear(h1, self.w2, self.b2))
+        h1 = tanh(F.linear(obs, self.w1, self.b1))
+        return tanh(F.linear(h1, self.w2, self.b2))
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """Actions of every head, (B, K, A) (a permuted view of a head-major (K, A, B) tensor)."""
@@ -128,20 +159,28 @@ class Actor(nn.Module):
         `backward` reads. `w3_lowp`: a copy of W3 in `matmul_dtype` kept current by the caller
         (the learner's bf16 shadow), used instead of converting W3. Call under `torch.no_grad()`."""
         _check_unmasked(self, "Actor.forward_train")
-        h1 = torch.addmm(self.b1, obs, self.w1.t()).tanh_()
-        h2 = torch.addmm(self.b2, h1, self.w2.t()).tanh_()
+        h1 = tanh_(torch.addmm(self.b1, obs, self.w1.t()))
+        h2 = tanh_(torch.addmm(self.b2, h1, self.w2.t()))
         act, heads = actor_heads_forward(h2, self.w3, self.b3, self.w4, self.b4, self.matmul_dtype, w3_lowp)
         return act.permute(2, 0, 1), (obs, h1, h2, heads)
 
     def preactivations(self, obs: torch.Tensor) -> torch.Tensor:
-        """The heads' pre-tanh outputs `u_i(s)` (`mu_i = tanh(u_i)`), (B, K, A), in plain autograd
-        operations (the learners' pre-activation penalty, AgentConfig.preact_l2)."""
+        """The heads' pre-tanh outputs `u_i(s)` (`mu_i = tanh(u_i)`), (B, K, A) (the learners'
+        pre-activation penalty, AgentConfig.preact_l2)."""
+        return self.actions_and_preactivations(obs)[1]
+
+    def actions_and_preactivations(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """`forward(obs)` and `preactivations(obs)` from one pass, both (B, K, A) and
+        differentiable (the actor step with AgentConfig.preact_l2), in plain autograd operations:
+        every head's layer 3 in one batched product (measured faster here than a product per
+        run of heads that share a mask)."""
         if self.input_masks is None:
             h2 = self.torso(obs).expand(self.num_heads, -1, -1)  # (K, B, H), every head the same
         else:
             h2 = self.torso(_per_head_inputs(self, obs))[self.head_group]  # each head its mask's
-        h3 = torch.tanh(torch.baddbmm(self.b3.unsqueeze(1), h2, self.w3.transpose(1, 2)))
-        return torch.baddbmm(self.b4.unsqueeze(1), h3, self.w4.transpose(1, 2)).permute(1, 0, 2)
+        h3 = tanh(torch.baddbmm(self.b3.unsqueeze(1), h2, self.w3.transpose(1, 2)))
+        u = torch.baddbmm(self.b4.unsqueeze(1), h3, self.w4.transpose(1, 2)).permute(1, 0, 2)
+        return torch.tanh(u), u
 
     def saved_preactivations(self, saved: tuple) -> torch.Tensor:
         """`preactivations` from what `forward_train` saved, (B, K, A) (a view of head-major)."""
@@ -242,10 +281,10 @@ class Critic(nn.Module):
     def trunk(self, obs: torch.Tensor) -> torch.Tensor:
         """The state-only part of the second layer, (B, H): `W2 h1(s)` ("preactivation") or
         `tanh(W2 h1(s) + b2)` ("additive")."""
-        h1 = torch.tanh(F.linear(obs, self.w1, self.b1))
+        h1 = tanh(F.linear(obs, self.w1, self.b1))
         if self.form == "preactivation":
             return F.linear(h1, self.w2)
-        return torch.tanh(F.linear(h1, self.w2, self.b2))
+        return tanh(F.linear(h1, self.w2, self.b2))
 
     def heads(self, trunk: torch.Tensor, action: torch.Tensor) -> torch.Tensor:
         """Q of every head, (B, K), from `trunk(s)` and the action: (B, A), one action for all
@@ -281,10 +320,10 @@ class Critic(nn.Module):
         """`trunk` without autograd: (h1, z), both (B, H). In the pre-activation form z is the
         transposed view of an (H, B) product, the layout the per-head part reads (no copy)."""
         _check_unmasked(self, "Critic's training pass")
-        h1 = torch.addmm(self.b1, obs, self.w1.t()).tanh_()
+        h1 = tanh_(torch.addmm(self.b1, obs, self.w1.t()))
         if self.form == "preactivation":
             return h1, torch.mm(self.w2, h1.t()).t()
-        return h1, torch.addmm(self.b2, h1, self.w2.t()).tanh_()
+        return h1, tanh_(torch.addmm(self.b2, h1, self.w2.t()))
 
     def forward_train(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, tuple]:
         """`forward` without autograd, for `backward`: Q (B, K) and what `backward` reads.
