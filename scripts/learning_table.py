@@ -115,10 +115,14 @@ def main(argv: list[str] | None = None) -> int:
     if scripted is None:
         from iu.experiments.scripted import scripted_level
 
-        first = runs[0]["config"]  # the pusher deciding as often as the runs do (where they all agree)
-        repeats = {run["config"].get("action_repeat", 1) for run in runs}
+        first = runs[0]["config"]  # the pusher deciding as often as the runs do
+        repeats = sorted({run["config"].get("action_repeat", 1) for run in runs})
+        if len(repeats) > 1:
+            print(f"learning_table: the runs hold each action for {', '.join(map(str, repeats))} control steps; "
+                  f"give the scripted pusher's level with --scripted", file=sys.stderr)
+            return 2
         scripted = scripted_level(first["experiment"], first["task_names"][first["intentional_index"]],
-                                  scale=first.get("scale"), action_repeat=repeats.pop() if len(repeats) == 1 else 1).reward
+                                  scale=first.get("scale"), action_repeat=repeats[0]).reward
     groups = defaultdict(list)
     for run in runs:
         groups[(run["variant"], run["tasks"])].append(run)

@@ -151,6 +151,22 @@ def test_the_shared_layers_tanh_is_torch_s_in_value_and_gradient(dtype, contiguo
     assert (type(y.grad_fn).__name__ == "_TanhBackward") == (dtype == torch.float32 and contiguous)  # the kernel's
 
 
+def test_the_in_place_tanh_stays_differentiable_where_autograd_records():
+    """networks.tanh_ (the fast learner's no-grad passes) takes torch's tanh_ where autograd
+    records its input, so that a backward pass through it is tanh's."""
+    from iu.agent.networks import tanh_
+
+    x = torch.randn(5, 40, generator=torch.Generator().manual_seed(0), requires_grad=True)
+    y = tanh_(x * 2.0)
+    y.sum().backward()
+    torch.testing.assert_close(x.grad, 2.0 * (1 - torch.tanh(2.0 * x.detach()) ** 2))
+    with torch.no_grad():
+        z = x.detach() * 2.0
+        version = z._version
+        assert tanh_(z) is z and z._version > version  # in place, and known to be written
+        torch.testing.assert_close(z, torch.tanh(2.0 * x.detach()), rtol=0, atol=5e-7)
+
+
 def test_large_actions_and_other_dtypes_take_the_torch_path():
     assert not kernels.usable(torch.zeros(2), action_size=kernels.MAX_ACTION + 1)
     assert not kernels.usable(torch.zeros(2, dtype=torch.float64), action_size=2)
@@ -353,7 +369,12 @@ def test_fused_kernels_name_a_bad_argument():
         kernels.actor_out_backward(g_act.transpose(1, 2), act, h3, w4)  # not contiguous
     with pytest.raises(ValueError, match="dtype must be"):
         kernels.actor_out_backward(g_act, act, h3, w4, torch.float16)
-    with pytest.raises(ValueError, match="contiguous float32"):
+    with pytest.raises(ValueError, match="contiguous float32 CPU"):
         kernels.tanh(torch.zeros(4, 4).t())
+    with pytest.raises(ValueError, match="contiguous float32 CPU"):
+        kernels.tanh(torch.zeros(4, device="meta"))  # not memory the kernel can read
     with pytest.raises(ValueError, match="out must be"):
         kernels.tanh(torch.zeros(4), out=torch.zeros(5))
+    buffer = torch.zeros(8)
+    with pytest.raises(ValueError, match="x itself or memory apart"):
+        kernels.tanh(buffer[:4], out=buffer[2:6])  # overlapping slices of one buffer

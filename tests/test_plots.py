@@ -153,6 +153,7 @@ def test_a_run_that_holds_its_actions_longer_is_plotted_against_decisions(tmp_pa
     (run / "config.json").write_text(json.dumps({**config, "action_repeat": 4}))
     assert plots.steps_label(4, 4) == "decisions (each held 4 x 0.05 s)"
     assert plots.steps_label(1, 4) == "decisions (environment steps of the agent)"  # one update a step
+    assert plots.steps_label() == "environment steps"  # no runs: nothing held longer
     # the intentional-task figure over the run's seeds says decisions too
     import matplotlib.axes
 

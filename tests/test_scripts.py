@@ -110,6 +110,9 @@ def test_learning_curves_show_a_run_at_zero_and_name_decisions(tmp_path: Path) -
     bottom, top = ax.get_ylim()
     assert bottom < 0.0 and top >= 0.5
     assert ax.get_xlabel() == "decisions (each held 4 x 0.05 s)"
+    # runs that hold their actions differently have no one scripted level: it must be given
+    other = _study_run(tmp_path / "fine-k2-s0", [0.0, 0.1, 0.2], seed=0)  # action_repeat 1
+    assert module["main"]([str(some), str(other)]) == 2
 
 
 def test_learning_table_names_a_sweep_run_by_the_preset_its_values_are(tmp_path: Path) -> None:

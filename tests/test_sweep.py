@@ -116,6 +116,10 @@ def test_plan_behaviour_tasks_and_action_repeat(tmp_path: Path) -> None:
     ({"behaviour_tasks": "near(red, pad)", "schedules": ["segment"], "tasks": [1, 7]},
      "the 1-task stream holds none of"),
     ({"behaviour_tasks": "near(red,", "schedules": ["segment"]}, "is not a task"),
+    ({"behaviour_tasks": "gather_to_pad;gather_to_pad", "schedules": ["segment"]}, "twice"),
+    ({"behaviour_tasks": "gather_to_pad; near(red,pad)&near(blue,pad)&near(green,pad)", "schedules": ["segment"]},
+     "twice"),  # a named compound and its formula: one head
+    ({"behaviour_tasks": ["gather_to_pad"], "schedules": ["segment"]}, "separated by ';'"),
     ({"action_repeat": 3}, "divides the episode's 200 control steps"),
     ({"action_repeat": 0}, "action_repeat"),
     ({"action_repeat": 4, "eval_every": 175}, r"multiple of the episode length \(50\)"),

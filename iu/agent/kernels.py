@@ -371,11 +371,14 @@ def actor_out_backward(g_act: torch.Tensor, act: torch.Tensor, h3: torch.Tensor,
 def tanh(x: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """`torch.tanh(x)` for a contiguous float32 tensor, within a few float ulps of it, into `out`
     (a new tensor, or `x` itself for in place)."""
-    if x.dtype != torch.float32 or not x.is_contiguous():
-        raise ValueError(f"x must be a contiguous float32 tensor, got {x.dtype} of strides {x.stride()}")
+    if not (x.is_contiguous() and usable(x)):
+        raise ValueError(f"x must be a contiguous float32 CPU tensor (and the kernels built), got {x.dtype} "
+                         f"on {x.device} of strides {x.stride()}")
     if out is None:
         out = torch.empty_like(x)
-    elif out.shape != x.shape or out.dtype != torch.float32 or not out.is_contiguous():
-        raise ValueError("out must be a contiguous float32 tensor of x's shape")
+    elif out.shape != x.shape or not (out.is_contiguous() and usable(out)):
+        raise ValueError("out must be a contiguous float32 CPU tensor of x's shape")
+    elif out.data_ptr() != x.data_ptr() and out.untyped_storage().data_ptr() == x.untyped_storage().data_ptr():
+        raise ValueError("out must be x itself or memory apart from x's (threads write it in slices)")
     _lib.tanh_forward(x.numel(), x.data_ptr(), out.data_ptr(), torch.get_num_threads())
     return out

@@ -48,9 +48,12 @@ def tanh(x: torch.Tensor) -> torch.Tensor:
 
 
 def tanh_(x: torch.Tensor) -> torch.Tensor:
-    """`x.tanh_()` as `tanh` computes it (the fast learner's no-grad passes: the same values)."""
-    if x.is_contiguous() and kernels.usable(x):
-        return kernels.tanh(x, out=x)
+    """`x.tanh_()` as `tanh` computes it (the fast learner's no-grad passes: the same values);
+    where autograd records x, torch's own, which it can differentiate."""
+    if x.is_contiguous() and kernels.usable(x) and not (torch.is_grad_enabled() and x.requires_grad):
+        kernels.tanh(x, out=x)
+        torch.autograd.graph.increment_version(x)  # written in place: a saved x is stale now
+        return x
     return x.tanh_()
 
 

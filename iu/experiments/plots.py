@@ -307,7 +307,7 @@ def steps_label(*action_repeats: int) -> str:
     """The x axis of curves over training steps of runs that hold each action these numbers of
     control steps: decisions where an action is held longer."""
     repeats = set(action_repeats)
-    if repeats == {1}:
+    if repeats <= {1}:
         return "environment steps"
     if len(repeats) == 1:
         return f"decisions (each held {repeats.pop()} x 0.05 s)"

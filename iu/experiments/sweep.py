@@ -210,7 +210,9 @@ class SweepConfig:
         if self.behaviour_tasks is not None:
             from iu.experiments.train import SUBSET_SCHEDULES
 
-            if not str(self.behaviour_tasks).strip(" ;"):
+            if not isinstance(self.behaviour_tasks, str):
+                raise ValueError(f"behaviour_tasks must be tasks separated by ';', got {self.behaviour_tasks!r}")
+            if not self.behaviour_tasks.strip(" ;"):
                 raise ValueError("--behaviour-tasks must not be empty")
             other = [name for name in self.schedules if name not in SUBSET_SCHEDULES]
             if other:
@@ -223,8 +225,11 @@ class SweepConfig:
                     if not any(_holds(experiment.tasks(c), name) for c in counts):
                         raise ValueError(f"--behaviour-tasks names {name!r}, which none of the compared streams "
                                          f"has (the {max(counts)}-task stream: {'; '.join(largest)})")
-                for count in counts:
-                    stream_behaviour(self.behaviour_tasks, experiment.tasks(count))
+                from iu.experiments.train import behaviour_heads
+
+                for count in counts:  # each run's part of the list, as its train will read it (no task twice)
+                    stream = experiment.tasks(count)
+                    behaviour_heads(stream_behaviour(self.behaviour_tasks, stream), stream)
         if _not_int(self.steps):
             raise ValueError(f"steps must be a positive integer, got {self.steps!r}")
         from iu.agent import AgentConfig
@@ -436,7 +441,8 @@ def _check_same_run(config: "TrainConfig") -> None:
     if not isinstance(stored, dict):
         return
     planned = json.loads(json.dumps(config.to_dict()))
-    # A run written before a run field existed was trained with that field's default.
+    # A run written before a run field existed was trained with that field's default (the
+    # unresolved one: a field whose default `resolved()` fills in would need its resolved value).
     defaults = json.loads(json.dumps(type(config)().to_dict()))
     stored = {**{k: v for k, v in defaults.items() if k not in stored and k != "agent"}, **stored}
     if isinstance(stored.get("agent"), dict):
