@@ -177,12 +177,15 @@ class Actor(nn.Module):
         differentiable (the actor step with AgentConfig.preact_l2), in plain autograd operations:
         every head's layer 3 in one batched product (measured faster here than a product per
         run of heads that share a mask)."""
+        # Head-major, h2 (K, H, B), h3 (K, H, B), u (K, A, B), as `actor_heads_forward`: the
+        # backward's products give dW3 and dW4 in the parameters' own layout (dW3 transposed was
+        # a 7 MB copy at K = 43), and dW3 = g3 h2^T reads h2 as the transposed view it runs fastest on.
         if self.input_masks is None:
-            h2 = self.torso(obs).expand(self.num_heads, -1, -1)  # (K, B, H), every head the same
+            h2 = self.torso(obs).t().expand(self.num_heads, -1, -1)  # every head the same
         else:
-            h2 = self.torso(_per_head_inputs(self, obs))[self.head_group]  # each head its mask's
-        h3 = tanh(torch.baddbmm(self.b3.unsqueeze(1), h2, self.w3.transpose(1, 2)))
-        u = torch.baddbmm(self.b4.unsqueeze(1), h3, self.w4.transpose(1, 2)).permute(1, 0, 2)
+            h2 = self.torso(_per_head_inputs(self, obs)).transpose(1, 2)[self.head_group]  # each its mask's
+        h3 = tanh(torch.baddbmm(self.b3.unsqueeze(2), self.w3, h2))
+        u = torch.baddbmm(self.b4.unsqueeze(2), self.w4, h3).permute(2, 0, 1)
         return torch.tanh(u), u
 
     def saved_preactivations(self, saved: tuple) -> torch.Tensor:
