@@ -130,6 +130,11 @@ def load_run_data(run_dir: str | Path) -> RunData:
     repeat = config.get("action_repeat", 1)  # absent: a run from before --action-repeat, which held none
     if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
         raise ValueError(f"{run_dir / CONFIG_NAME}: action_repeat must be a whole number >= 1, got {repeat!r}")
+    from iu.experiments.sweep import _episode_steps
+
+    if _episode_steps() % repeat:  # no playroom run held its actions so (train refuses it)
+        raise ValueError(f"{run_dir / CONFIG_NAME}: action_repeat {repeat} does not divide the episode's "
+                         f"{_episode_steps()} control steps")
     return RunData(
         path=run_dir,
         experiment=config.get("env") or config["experiment"],
