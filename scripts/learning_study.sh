@@ -54,6 +54,8 @@ case "$variant" in
   default-task-inputs-segment-preact-0.01-repeat-4) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4" ;;
   default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour)  # the segment schedule over the 7 pad tasks' heads only
     flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4 --behaviour-tasks near(red,pad);near(blue,pad);near(green,pad);near(red,pad)&near(blue,pad);near(red,pad)&near(green,pad);near(blue,pad)&near(green,pad);gather_to_pad" ;;
+  default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-iw-6)  # the same, the gather head weighed 6 (a 7th of the shared layers' gradient, as with 7 heads)
+    flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4 --intentional-weight 6 --behaviour-tasks near(red,pad);near(blue,pad);near(green,pad);near(red,pad)&near(blue,pad);near(red,pad)&near(green,pad);near(blue,pad)&near(green,pad);gather_to_pad" ;;
   default-task-inputs-segment-td3) flags="--agent default --head-inputs task --schedule segment --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-td3)           flags="--agent default --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-b256)          flags="--agent default --batch-size 256" ;;

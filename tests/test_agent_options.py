@@ -635,3 +635,46 @@ def test_masks_are_required_checked_and_kept_in_checkpoints():
     d = make_learner(_masked(), OBS, ACT, 5, input_masks=given)
     given[0, 0] = 0  # the caller's array is not the learner's
     assert d.state.actor.input_masks[0, 0] == 1 and d.state.critic.input_masks[0, 0] == 1
+
+
+# ---------------------------------------------------------------- the intentional head's weight
+
+
+def test_weighted_losses_are_the_weighted_sums_over_heads():
+    from iu.agent.losses import actor_loss, td_loss, weighted_actor_loss
+
+    g = torch.Generator().manual_seed(0)
+    q, y, w = torch.randn(5, 3, generator=g), torch.randn(5, 3, generator=g), torch.tensor([1.0, 4.0, 1.0])
+    torch.testing.assert_close(td_loss(q, y, w), ((y - q) ** 2 * w).sum() / 5)
+    torch.testing.assert_close(td_loss(q, y, torch.ones(3)), td_loss(q, y))
+    torch.testing.assert_close(weighted_actor_loss(q, w), -(q * w).sum() / 5)
+    torch.testing.assert_close(weighted_actor_loss(q, torch.ones(3)), actor_loss(q))
+
+
+def test_the_intentional_weight_moves_the_shared_layers_and_leaves_the_other_heads_own_layers_alone():
+    """One update from the same start and batch: the other heads' own critic layers get the
+    same gradient and so the same Adam step; the intentional head's own layers a gradient W
+    times larger, the same step but for Adam's epsilon; the shared trunk another step."""
+    states = {}
+    for weight in (1.0, 5.0):
+        cfg = _small(learner="autograd", intentional_weight=weight, critic_l2=0.0)  # (L2 would not scale)
+        learner = make_learner(cfg, OBS, ACT, 3, seed=4, intentional=1)
+        assert isinstance(learner, AutogradLearner)
+        learner.update(_batch(16, 3, seed=2))
+        states[weight] = {k: v.detach().clone() for k, v in learner.state.critic.named_parameters()}
+    one, five = states[1.0], states[5.0]
+    for name in ("u", "c", "v", "d"):
+        for head in (0, 2):
+            assert torch.equal(one[name][head], five[name][head]), name
+        torch.testing.assert_close(one[name][1], five[name][1], rtol=1e-3, atol=1e-7)
+    assert not torch.equal(one["w2"], five["w2"])
+
+
+def test_the_intentional_weight_is_checked():
+    with pytest.raises(ValueError, match="intentional_weight"):
+        _small(intentional_weight=0.0)
+    with pytest.raises(ValueError, match="behaviour_cloning"):
+        _small(intentional_weight=2.0, behaviour_cloning=2.5)
+    with pytest.raises(ValueError, match="intentional head"):
+        make_learner(_small(learner="autograd", intentional_weight=2.0), OBS, ACT, 3, seed=0)
+    assert _small(intentional_weight=2.0).fast_path_gaps() == ["intentional_weight"]

@@ -16,7 +16,7 @@ import torch
 from iu.agent.config import AgentConfig
 from iu.agent.learner import Learner, _adam, critic_adam_groups, network_state
 from iu.agent.losses import (action_penalty, actor_loss, bc_actor_loss, imitation_loss, return_baseline, td_loss,
-                             td_target)
+                             td_target, weighted_actor_loss)
 from iu.agent.networks import Critic
 from iu.agent.replay import Batch
 
@@ -60,6 +60,12 @@ class AutogradLearner(Learner):
                          intentional=intentional)
         if config.bootstrap_heads == "intentional" and intentional is None:
             raise ValueError("bootstrap_heads 'intentional' needs the learner's intentional head (intentional=...)")
+        if config.intentional_weight != 1.0 and intentional is None:
+            raise ValueError("intentional_weight needs the learner's intentional head (intentional=...)")
+        self.head_weights = None  # (K,): 1 for every head but the intentional one
+        if config.intentional_weight != 1.0:
+            self.head_weights = torch.ones(num_heads, device=self.device)
+            self.head_weights[intentional] = config.intentional_weight
         if config.bootstrap == "best-other-head" and num_heads < 2:
             raise ValueError("bootstrap 'best-other-head' needs at least two heads (there is no other head)")
         self.critic2 = self.target_critic2 = self.critic2_opt = None
@@ -125,12 +131,13 @@ class AutogradLearner(Learner):
         c_loss = q = None
         for critic, _, opt in critics:
             q_i = critic(obs, action)
-            loss = td_loss(q_i, y)
+            loss = td_loss(q_i, y, self.head_weights)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            if c_loss is None:
-                c_loss, q = loss.detach(), q_i.detach()
+            if c_loss is None:  # reported as eq. 2-3's sum, whatever the heads' weights
+                c_loss = loss.detach() if self.head_weights is None else td_loss(q_i.detach(), y)
+                q = q_i.detach()
 
         # Actor step (eq. 4) through the updated first critic; its parameters get no gradient.
         a_loss = None
@@ -140,8 +147,12 @@ class AutogradLearner(Learner):
             else:
                 actions = s.actor(obs)
             q_own = s.critic(obs, actions)
-            a_loss = (bc_actor_loss(q_own, actions, action, cfg.behaviour_cloning) if cfg.behaviour_cloning > 0
-                      else actor_loss(q_own))
+            if cfg.behaviour_cloning > 0:
+                a_loss = bc_actor_loss(q_own, actions, action, cfg.behaviour_cloning)
+            elif self.head_weights is not None:
+                a_loss = weighted_actor_loss(q_own, self.head_weights)
+            else:
+                a_loss = actor_loss(q_own)
             if cfg.self_imitation > 0:
                 if batch.returns is None:
                     raise ValueError("self_imitation needs batches with episode returns "

@@ -204,6 +204,14 @@ class AgentConfig:
     which are off the replay's data, does not enter its target). K target-critic passes per
     critic and update instead of one (`bootstrap_heads` "all"); needs the autograd learner."""
 
+    intentional_weight: float = 1.0
+    """The intentional head's weight in the sums over heads of the critic's and the actor's losses
+    (eq. 2-4 weigh every head 1): its share of the gradient that reaches the shared layers (the
+    critic's trunk, the actor's torso), which with 43 heads is a 43rd where with 7 it is a 7th.
+    Adam normalises each parameter's step, so every head's own layers move as at 1 (where no
+    critic_l2 is added to the gradient, as in the default agent). Needs the autograd learner and
+    the learner's intentional head."""
+
     bootstrap_heads: str = "all"
     """The heads whose TD target `bootstrap` sets: "all" (default), or "intentional", the
     intentional head alone (every other head bootstraps from its own action, eq. 2): the head of
@@ -312,6 +320,8 @@ class AgentConfig:
             gaps.append("behaviour_cloning")
         if self.bootstrap != "own":
             gaps.append("bootstrap")
+        if self.intentional_weight != 1.0:
+            gaps.append("intentional_weight")
         return gaps
 
     def __post_init__(self) -> None:
@@ -352,6 +362,7 @@ class AgentConfig:
         number("self_imitation", 0.0, math.inf, False, True)
         number("behaviour_cloning", 0.0, math.inf, False, True)
         number("head_imitation", 0.0, math.inf, False, True)
+        number("intentional_weight", 0.0, math.inf, True, True)
         number("rare_share", 0.0, 1.0, True, False)
         number("target_noise", 0.0, math.inf, False, True)
         number("target_noise_clip", 0.0, math.inf, False, True)
@@ -366,6 +377,9 @@ class AgentConfig:
         if self.bootstrap_heads != "all" and self.bootstrap == "own":
             raise ValueError(f"AgentConfig.bootstrap_heads {self.bootstrap_heads!r} needs a bootstrap other than "
                              "'own' (--bootstrap best-head or best-other-head)")
+        if self.intentional_weight != 1.0 and self.behaviour_cloning > 0:
+            raise ValueError("AgentConfig.intentional_weight weighs eq. 4's actor loss; it does not go with "
+                             "behaviour_cloning's")
         if self.self_imitation_baseline != "critic" and self.self_imitation == 0:
             raise ValueError(f"AgentConfig.self_imitation_baseline {self.self_imitation_baseline!r} "
                              "needs self_imitation > 0 (--self-imitation W)")

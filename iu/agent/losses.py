@@ -37,13 +37,15 @@ def return_bounds(reward_min: float, reward_max: float, gamma: float) -> tuple[f
     return min(0.0, reward_min) / (1.0 - gamma), max(0.0, reward_max) / (1.0 - gamma)
 
 
-def td_loss(q: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+def td_loss(q: torch.Tensor, y: torch.Tensor, head_weights: torch.Tensor | None = None) -> torch.Tensor:
     """`(1/B) sum_j sum_i (y_j^i - Q_i(s_j, a_j))^2` (eq. 2-3) for TD targets `y` (B, K)
-    (`td_target`; no gradient flows into them)."""
+    (`td_target`; no gradient flows into them); with `head_weights` (K,), head i's terms
+    weighed by w_i (AgentConfig.intentional_weight)."""
     # eq. 2: delta_j^i = y_j^i - Q_i(s_j, a_j)
     delta = y.detach() - q
     # eq. 3: w <- w + alpha sum_j sum_i delta_j^i grad_w Q_i, the descent direction of this loss
-    return delta.square().sum(dim=1).mean()
+    squares = delta.square() if head_weights is None else delta.square() * head_weights
+    return squares.sum(dim=1).mean()
 
 
 def critic_loss(q: torch.Tensor, rewards: torch.Tensor, next_q_target: torch.Tensor,
@@ -66,6 +68,11 @@ def actor_loss(q_at_own_actions: torch.Tensor) -> torch.Tensor:
     caller must keep this loss's gradient away from the critic's parameters.
     """
     return -q_at_own_actions.sum(dim=1).mean()
+
+
+def weighted_actor_loss(q_at_own_actions: torch.Tensor, head_weights: torch.Tensor) -> torch.Tensor:
+    """`-(1/B) sum_j sum_i w_i Q_i(s_j, mu_i(s_j))`: eq. 4 with head i weighed by w_i (K,)."""
+    return -(q_at_own_actions * head_weights).sum(dim=1).mean()
 
 
 def action_penalty(actions: torch.Tensor, batch_size: int, action_dim: int, weight: float) -> torch.Tensor:
