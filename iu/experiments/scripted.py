@@ -33,11 +33,11 @@ def scripted_level(experiment: str, task: str | None = None, episodes: int = 50,
     `Evaluator.run(seed=seed)` seeds an agent's; `action_repeat`: deciding every action_repeat
     control steps, as an agent trained with `--action-repeat` does (its reward the mean over the
     episode's decisions). ValueError for a task it cannot solve."""
-    from iu.experiments.train import check_action_repeat
-    from iu.playroom import PlayroomEnv, SceneConfig
+    from iu.experiments.train import decision_timing
+    from iu.playroom import PlayroomEnv
     from iu.playroom.scripted import ScriptedPusher, scripted_act
 
-    check_action_repeat(action_repeat)
+    timing = decision_timing(action_repeat)
 
     preset = presets.get(experiment)
     task = preset.intentional if task is None else task
@@ -46,9 +46,7 @@ def scripted_level(experiment: str, task: str | None = None, episodes: int = 50,
     scene_scale = preset.scale if scale is None else scale
 
     def make_env():
-        return PlayroomEnv(blocks=preset.blocks, pad=preset.pad, scale=scene_scale, tasks=[task],
-                           control_step=SceneConfig.control_step * action_repeat,
-                           episode_steps=SceneConfig.episode_steps // action_repeat)
+        return PlayroomEnv(blocks=preset.blocks, pad=preset.pad, scale=scene_scale, tasks=[task], **timing)
 
     ScriptedPusher(task, make_env().config)  # a task it cannot solve fails before any episode
     evaluator = Evaluator(make_env, 1, 0, 1, episodes, threads=threads)

@@ -208,7 +208,8 @@ class SweepConfig:
             raise ValueError("--action-repeat is a playroom option; it does not apply with --env")
         episode //= self.action_repeat  # decisions
         if self.behaviour_tasks is not None:
-            from iu.experiments.train import SUBSET_SCHEDULES
+            from iu.agent.behaviour import SUBSET_SCHEDULES
+            from iu.experiments.train import behaviour_heads, behaviour_task_names
 
             if not isinstance(self.behaviour_tasks, str):
                 raise ValueError(f"behaviour_tasks must be tasks separated by ';', got {self.behaviour_tasks!r}")
@@ -221,12 +222,10 @@ class SweepConfig:
             if self.env is None:  # every task must be in some compared stream (a typo is not skipped)
                 counts = self.tasks if self.tasks is not None else experiment.task_counts
                 largest = experiment.tasks(max(counts))
-                for name in _behaviour_names(self.behaviour_tasks):
+                for name in behaviour_task_names(self.behaviour_tasks):
                     if not any(_holds(experiment.tasks(c), name) for c in counts):
                         raise ValueError(f"--behaviour-tasks names {name!r}, which none of the compared streams "
                                          f"has (the {max(counts)}-task stream: {'; '.join(largest)})")
-                from iu.experiments.train import behaviour_heads
-
                 for count in counts:  # each run's part of the list, as its train will read it (no task twice)
                     stream = experiment.tasks(count)
                     behaviour_heads(stream_behaviour(self.behaviour_tasks, stream), stream)
@@ -288,10 +287,6 @@ def _episode_steps() -> int:
         return EPISODE_STEPS
 
 
-def _behaviour_names(behaviour_tasks: str) -> list[str]:
-    return [t.strip() for t in behaviour_tasks.split(";") if t.strip()]
-
-
 def _holds(stream: list[str], name: str) -> bool:
     """Whether `stream` has the task `name` (or an equivalent one); ValueError if it is no task."""
     from iu.tasks import find_task, parse
@@ -312,7 +307,9 @@ def stream_behaviour(behaviour_tasks: str | None, stream: list[str]) -> str | No
     as a run's --behaviour-tasks; None where it is None. ValueError if the stream holds none."""
     if behaviour_tasks is None:
         return None
-    held = [name for name in _behaviour_names(behaviour_tasks) if _holds(stream, name)]
+    from iu.experiments.train import behaviour_task_names
+
+    held = [name for name in behaviour_task_names(behaviour_tasks) if _holds(stream, name)]
     if not held:
         raise ValueError(f"the {len(stream)}-task stream holds none of --behaviour-tasks {behaviour_tasks!r}; "
                          f"compare only the streams that do (--tasks)")

@@ -245,12 +245,21 @@ def _check_field_types(cls: type, values: dict[str, Any]) -> None:
             raise ValueError(f"config field {name} must be {' or '.join(k.__name__ for k in kinds)}, got {value!r}")
 
 
-def check_action_repeat(action_repeat) -> None:
-    """ValueError unless `action_repeat` is a whole number >= 1 that divides the episode."""
+def decision_timing(action_repeat) -> dict[str, Any]:
+    """The PlayroomEnv arguments of a playroom that holds each action `action_repeat` control
+    steps (control_step, episode_steps: the same 10-s episode in fewer decisions); ValueError
+    unless `action_repeat` is a whole number >= 1 that divides the episode."""
     if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) \
             or action_repeat < 1 or SceneConfig.episode_steps % action_repeat:
         raise ValueError(f"action_repeat must be a whole number >= 1 that divides the episode's "
                          f"{SceneConfig.episode_steps} control steps, got {action_repeat!r}")
+    return {"control_step": SceneConfig.control_step * action_repeat,
+            "episode_steps": SceneConfig.episode_steps // action_repeat}
+
+
+def behaviour_task_names(behaviour_tasks: str) -> list[str]:
+    """The tasks of a --behaviour-tasks text, separated by ';'."""
+    return [t.strip() for t in behaviour_tasks.split(";") if t.strip()]
 
 
 def make_env_factory(config: TrainConfig, render_mode: str | None = None):
@@ -276,7 +285,7 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
 
     experiment = presets.get(config.experiment)
     task_list = config.stream()
-    check_action_repeat(config.action_repeat)  # before any playroom is built, a reloaded run's too
+    timing = decision_timing(config.action_repeat)  # checked before any playroom is built, a reloaded run's too
 
     def make_env() -> PlayroomEnv:
         return PlayroomEnv(
@@ -287,8 +296,7 @@ def make_env_factory(config: TrainConfig, render_mode: str | None = None):
             intentional=config.intentional,
             observation=config.observation or "relative",
             observed=None if config.observe is None else tuple(n.strip() for n in config.observe.split(",") if n.strip()),
-            control_step=SceneConfig.control_step * config.action_repeat,
-            episode_steps=SceneConfig.episode_steps // config.action_repeat,
+            **timing,
         )
 
     return make_env
@@ -318,7 +326,7 @@ def behaviour_heads(behaviour_tasks: str | None, task_names: list[str]) -> list[
     from iu.tasks import find_task
 
     heads = []
-    for name in (t.strip() for t in behaviour_tasks.split(";") if t.strip()):
+    for name in behaviour_task_names(behaviour_tasks):
         try:
             head = find_task(task_names, name)
         except ValueError:  # not in the stream, or not the language's (an --env head's name)
