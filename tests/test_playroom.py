@@ -35,6 +35,10 @@ def test_check_env_wrapped(kwargs):
 
 
 def test_register_is_idempotent_and_time_limit_is_200():
+    from iu.experiments.presets import EPISODE_STEPS  # the length runs are planned and read with
+    from iu.playroom.scene import SceneConfig
+
+    assert SceneConfig().episode_steps == EPISODE_STEPS == 200
     register()
     register()
     env = gymnasium.make(ENV_ID)

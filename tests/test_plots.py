@@ -151,7 +151,7 @@ def test_a_run_that_holds_its_actions_longer_is_plotted_against_decisions(tmp_pa
         with pytest.raises(ValueError, match="action_repeat must be a whole number >= 1"):
             plots.load_run_data(run)
     (run / "config.json").write_text(json.dumps({**config, "action_repeat": 3}))
-    with pytest.raises(ValueError, match="does not divide the episode's 200 control steps"):
+    with pytest.raises(ValueError, match="divides the episode's 200 control steps, got 3"):
         plots.load_run_data(run)
     (run / "config.json").write_text(json.dumps({**config, "action_repeat": 4}))
     assert plots.steps_label(4, 4) == "decisions (each held 4 x 0.05 s)"

@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from iu.experiments import presets
 from iu.experiments.files import CONFIG_NAME, atomic_write_bytes, check_run_config, read_text
 from iu.experiments.metrics import METRICS_NAME, read_metrics_file
 
@@ -128,13 +129,10 @@ def load_run_data(run_dir: str | Path) -> RunData:
     if scale is not None and (isinstance(scale, bool) or not isinstance(scale, (int, float))):
         raise ValueError(f"{run_dir / CONFIG_NAME}: scale must be a number, got {scale!r}")
     repeat = config.get("action_repeat", 1)  # absent: a run from before --action-repeat, which held none
-    if isinstance(repeat, bool) or not isinstance(repeat, int) or repeat < 1:
-        raise ValueError(f"{run_dir / CONFIG_NAME}: action_repeat must be a whole number >= 1, got {repeat!r}")
-    from iu.experiments.sweep import _episode_steps
-
-    if _episode_steps() % repeat:  # no playroom run held its actions so (train refuses it)
-        raise ValueError(f"{run_dir / CONFIG_NAME}: action_repeat {repeat} does not divide the episode's "
-                         f"{_episode_steps()} control steps")
+    try:
+        presets.decisions_per_episode(repeat)  # what train accepts
+    except ValueError as e:
+        raise ValueError(f"{run_dir / CONFIG_NAME}: {e}") from None
     return RunData(
         path=run_dir,
         experiment=config.get("env") or config["experiment"],

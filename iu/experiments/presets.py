@@ -71,6 +71,20 @@ EXPERIMENTS: dict[str, Experiment] = {
 
 DEFAULT_EXPERIMENT = "fig3-left"
 
+EPISODE_STEPS = 200
+"""Control steps of 0.05 s in an episode of every experiment (SceneConfig.episode_steps, SPEC's
+10 s), here for what plans and reads runs without building a playroom."""
+
+
+def decisions_per_episode(action_repeat) -> int:
+    """An episode's decisions when each action is held `action_repeat` control steps; ValueError
+    unless `action_repeat` is a whole number >= 1 that divides the episode's control steps."""
+    if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) \
+            or action_repeat < 1 or EPISODE_STEPS % action_repeat:
+        raise ValueError(f"action_repeat must be a whole number >= 1 that divides the episode's "
+                         f"{EPISODE_STEPS} control steps, got {action_repeat!r}")
+    return EPISODE_STEPS // action_repeat
+
 
 def get(name: str) -> Experiment:
     """The experiment called `name`, or a ValueError listing the known ones."""

@@ -55,7 +55,6 @@ ERRORS_DIR = "errors"
 SCHEDULES = ("fixed", "random-episode", "switch-on-success", "uniform", "segment", "adaptive", "learned",
              "composed")
 """Behaviour schedules (design.md); validation asks `iu.agent.SCHEDULES` when it imports."""
-EPISODE_STEPS = 200  # the playroom's episode length (SceneConfig.episode_steps)
 POLL_S = 1.0  # seconds between progress polls
 
 
@@ -200,13 +199,9 @@ class SweepConfig:
                 raise ValueError(f"unknown schedule {name!r}; choose from {', '.join(known)}")
         if len(set(self.schedules)) != len(self.schedules):
             raise ValueError(f"schedules lists a schedule twice: {self.schedules}")
-        episode = _episode_steps()
-        if _not_int(self.action_repeat) or self.action_repeat < 1 or episode % self.action_repeat:
-            raise ValueError(f"action_repeat must be a whole number >= 1 that divides the episode's {episode} "
-                             f"control steps, got {self.action_repeat!r}")
+        episode = presets.decisions_per_episode(self.action_repeat)
         if self.env is not None and self.action_repeat != 1:
             raise ValueError("--action-repeat is a playroom option; it does not apply with --env")
-        episode //= self.action_repeat  # decisions
         if self.behaviour_tasks is not None:
             from iu.agent.behaviour import SUBSET_SCHEDULES
             from iu.experiments.train import behaviour_heads, behaviour_task_names
@@ -276,15 +271,6 @@ def _schedule_names() -> tuple[str, ...]:
         return tuple(registry)
     except ImportError:
         return SCHEDULES
-
-
-def _episode_steps() -> int:
-    try:
-        from iu.playroom.scene import SceneConfig
-
-        return int(SceneConfig().episode_steps)
-    except Exception:  # the playroom is optional for planning; its default length is SPEC's
-        return EPISODE_STEPS
 
 
 def _holds(stream: list[str], name: str) -> bool:

@@ -249,12 +249,8 @@ def decision_timing(action_repeat) -> dict[str, Any]:
     """The PlayroomEnv arguments of a playroom that holds each action `action_repeat` control
     steps (control_step, episode_steps: the same 10-s episode in fewer decisions); ValueError
     unless `action_repeat` is a whole number >= 1 that divides the episode."""
-    if isinstance(action_repeat, bool) or not isinstance(action_repeat, int) \
-            or action_repeat < 1 or SceneConfig.episode_steps % action_repeat:
-        raise ValueError(f"action_repeat must be a whole number >= 1 that divides the episode's "
-                         f"{SceneConfig.episode_steps} control steps, got {action_repeat!r}")
     return {"control_step": SceneConfig.control_step * action_repeat,
-            "episode_steps": SceneConfig.episode_steps // action_repeat}
+            "episode_steps": presets.decisions_per_episode(action_repeat)}
 
 
 def behaviour_task_names(behaviour_tasks: str) -> list[str]:
