@@ -80,22 +80,23 @@ LEARNING_OPTIONS = dict(n_step=3, target_clip=True, twin_critics=True, target_no
                         bootstrap_heads="intentional")
 
 
-@pytest.mark.parametrize("options", [{}, LEARNING_OPTIONS], ids=["default-agent", "learning-options"])
+@pytest.mark.parametrize("options", [{}, LEARNING_OPTIONS, dict(update_every=3)],
+                         ids=["default-agent", "learning-options", "update-every-3"])
 def test_resume_equals_an_uninterrupted_run(tmp_path, monkeypatch, options):
     """Also with every learning option on (the autograd learner, its second critic and noise
     generator, n-step sampling, the exploration's generators, the rewarded pool and the learned
     schedule's table all come back from the checkpoint)."""
     monkeypatch.setattr(ReplayBuffer, "POOL_REFRESH", 170)  # rebuilt on both sides of the split, not at it
     agent = AgentConfig(warmup=100, replay_size=5_000, **options)
-    schedule = "learned" if options else "fixed"
+    schedule = "learned" if options is LEARNING_OPTIONS else "fixed"
     whole = read_metrics(train(tiny(tmp_path / "whole", agent=agent, schedule=schedule), progress=False))
     train(tiny(tmp_path / "split", steps=400, agent=agent, schedule=schedule), progress=False)
     resumed = read_metrics(train(tiny(tmp_path / "split", steps=800, agent=agent, schedule=schedule), resume=True,
                                  progress=False))
     assert comparable(resumed) == comparable(whole)
     config = json.loads((tmp_path / "whole" / "config.json").read_text())
-    assert config["agent"]["learner"] == ("autograd" if options else "fast")  # what "auto" resolved to
-    if options:  # the rewarded pool was in use: rows report it
+    assert config["agent"]["learner"] == ("autograd" if options is LEARNING_OPTIONS else "fast")  # what "auto" resolved to
+    if options is LEARNING_OPTIONS:  # the rewarded pool was in use: rows report it
         assert all(0 < r["replay_pool_share"] < 1 for r in whole[1:]) and whole[-1]["replay_rare_tasks"] >= 1
 
 
@@ -352,6 +353,30 @@ def test_action_repeat_holds_each_action_for_several_control_steps(tmp_path):
         make_env_factory(edited)
     with pytest.raises(ValueError, match="--action-repeat is a playroom option"):
         TrainConfig(env="Pendulum-v1", action_repeat=2).resolved()
+
+
+@pytest.mark.parametrize("every, per_step", [(1, 1), (4, 1), (3, 2)])
+def test_update_every_n_steps_updates_at_every_nth_step_after_the_warm_up(tmp_path, monkeypatch, every, per_step):
+    import iu.experiments.train as train_module
+
+    at_steps = []
+    make_learner = train_module.make_learner
+
+    def counting(*args, **kwargs):
+        learner = make_learner(*args, **kwargs)
+        update = learner.update
+        learner.update = lambda batch: (at_steps.append(len(replays[-1])), update(batch))[1]
+        return learner
+
+    replays, buffer_init = [], ReplayBuffer.__init__
+    monkeypatch.setattr(ReplayBuffer, "__init__", lambda self, *a, **k: (replays.append(self), buffer_init(self, *a, **k))[1])
+    monkeypatch.setattr(train_module, "make_learner", counting)
+    agent = AgentConfig(warmup=100, replay_size=5_000, update_every=every, updates_per_step=per_step)
+    train(tiny(tmp_path / "run", steps=400, eval_every=200, agent=agent), progress=False)
+    # the replay holds one transition a step: an update's replay length is its step
+    assert at_steps == [s for s in range(100, 401) if s % every == 0 for _ in range(per_step)]
+    with pytest.raises(ValueError, match="update_every"):
+        AgentConfig(update_every=0)
 
 
 def test_with_action_repeat_the_schedules_segments_last_as_many_seconds(tmp_path, monkeypatch):

@@ -142,6 +142,12 @@ class AgentConfig:
     updates_per_step: int = 1
     """Learner updates per environment step after the warm-up."""
 
+    update_every: int = 1
+    """Environment steps between updates: `updates_per_step` updates at every N-th step after the
+    warm-up, a replay ratio of updates_per_step / N. N > 1 gathers N steps of experience per
+    update, as distributed DDPG's many actors do (D4PG), and a run's steps come up to N times as
+    fast where the update is most of a step's time (43 heads)."""
+
     device: str = "cpu"
     """Torch device of the networks and of sampled batches."""
 
@@ -340,7 +346,7 @@ class AgentConfig:
                 raise ValueError(f"AgentConfig.{name} must be in {lb}{lo}, {hi}{rb}, got {v!r}")
 
         for name in ("actor_hidden", "critic_hidden", "batch_size", "replay_size",
-                     "updates_per_step", "n_step", "actor_delay"):
+                     "updates_per_step", "update_every", "n_step", "actor_delay"):
             positive_int(name)
         if isinstance(self.warmup, bool) or not isinstance(self.warmup, int) or self.warmup < 0:
             raise ValueError(f"AgentConfig.warmup must be a non-negative integer, got {self.warmup!r}")

@@ -557,7 +557,7 @@ def _train_locked(config: TrainConfig, env, make_env, resume: bool, progress: bo
             episode_t = 0
 
         # Learn: every head from the same replayed minibatch (paper eq. 2-4).
-        if len(replay) >= max(agent_cfg.warmup, agent_cfg.batch_size):
+        if len(replay) >= max(agent_cfg.warmup, agent_cfg.batch_size) and step % agent_cfg.update_every == 0:
             for _ in range(agent_cfg.updates_per_step):
                 out = learner.update(replay.sample(agent_cfg.batch_size))
                 for key, value in out.items():
