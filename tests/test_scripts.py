@@ -507,3 +507,53 @@ def test_clone_scripted_labels_the_visited_states_with_the_pusher_s_action(tmp_p
     assert f"its actor loaded from {saved}" in capsys.readouterr().out
     assert out.read_text() == printed
     assert script["main"]([str(run_dir), "--task", "near(red, nowhere)"]) == 2
+
+
+def test_gradient_shares_split_the_shared_layers_gradient_into_the_heads(tmp_path: Path, capsys) -> None:
+    """The heads' gradients of the shared layers sum to the gradient of eq. 2-3's and eq. 4's
+    sums (with the run's head weights and pre-activation penalty) on the same minibatch; the
+    projected shares sum to 1 and are 1/K for heads that pull alike; a missing run is a clear error."""
+    import torch
+
+    from iu.agent import AgentConfig
+    from iu.agent.losses import action_penalty, td_loss, td_target, weighted_actor_loss
+    from iu.experiments.checkpoint import load_replay
+    from iu.experiments.run import load_run
+    from iu.experiments.train import TrainConfig, train
+
+    agent = AgentConfig(warmup=100, replay_size=1000, learner="autograd", intentional_weight=3.0, preact_l2=0.1)
+    run = train(TrainConfig(experiment="fig3-left", tasks=6, steps=400, eval_every=200, eval_episodes=1,
+                            eval_episodes_intentional=1, threads=1, out=str(tmp_path / "k6-fixed-s0"), agent=agent),
+                progress=False)
+    script = runpy.run_path(str(SCRIPTS / "gradient_shares.py"))
+    measured = script["head_gradients"](run, batches=1, seed=5)
+    loaded = load_run(run)
+    learner, cfg, s = loaded.learner, loaded.learner.config, loaded.learner.state
+    replay = ReplayBuffer(cfg.replay_size, learner.obs_dim, learner.action_dim, 6, seed=5, n_step=cfg.n_step,
+                          gamma=cfg.gamma)
+    replay.load_state_dict(load_replay(run))
+    b = learner.normalised(replay.sample(cfg.batch_size))  # the script's first minibatch
+    with torch.no_grad():
+        y = td_target(b.rewards, s.target_critic(b.next_obs, s.target_actor(b.next_obs)), 1.0 - b.terminal,
+                      cfg.gamma, b.steps, learner.target_bounds)
+    weights = learner.head_weights
+    assert weights[loaded.intentional_index] == 3.0
+    shared = ("w1", "b1", "w2", "b2")
+    critic_params = [p for n, p in s.critic.named_parameters() if n in shared]
+    critic_total = torch.autograd.grad(td_loss(s.critic(b.obs, b.action), y, weights), critic_params)
+    actions, u = s.actor.actions_and_preactivations(b.obs)
+    actor_loss = weighted_actor_loss(s.critic(b.obs, actions), weights) + action_penalty(
+        u, b.obs.shape[0], learner.action_dim, cfg.preact_l2)
+    actor_total = torch.autograd.grad(actor_loss, [p for n, p in s.actor.named_parameters() if n in shared])
+    for name, total in (("critic", critic_total), ("actor", actor_total)):
+        flat = np.concatenate([g.reshape(-1).double().numpy() for g in total])
+        assert measured[name].shape == (6, flat.size)
+        np.testing.assert_allclose(measured[name].sum(axis=0), flat, rtol=1e-4, atol=1e-6)
+        assert script["shares"](measured[name])["projected share"].sum() == pytest.approx(1.0)
+    alike = script["shares"](np.ones((4, 3)))
+    assert alike["projected share"] == pytest.approx([0.25] * 4) and alike["cos"] == pytest.approx([1.0] * 4)
+    out = tmp_path / "shares.md"
+    assert script["main"]([str(run), "--batches", "2", "--out", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "(intentional) |" in printed and printed in out.read_text()
+    assert script["main"]([str(tmp_path / "missing")]) == 2 and "gradient_shares.py:" in capsys.readouterr().err
