@@ -53,6 +53,7 @@ case "$variant" in
   default-task-inputs-segment-preact-0.01-bestother) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --bootstrap best-other-head --bootstrap-heads intentional" ;;
   default-task-inputs-segment-preact-0.01-repeat-2) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 2" ;;
   default-task-inputs-segment-preact-0.01-repeat-4) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4" ;;
+  default-task-inputs-segment-preact-0.01-repeat-4-ue-2) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4 --update-every 2" ;;
   default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour)  # the segment schedule over the 7 pad tasks' heads only
     flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4 --behaviour-tasks $pad_tasks" ;;
   default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-ue-2)  # the same, one update every 2 decisions
