@@ -58,6 +58,7 @@ def fit_task_critics(run, replay_state: dict, task: int, updates: int, batch_siz
                           n_step=cfg.n_step, gamma=cfg.gamma, rewarded_fraction=cfg.rewarded_fraction,
                           rare_share=cfg.rare_share)
     replay.load_state_dict(replay_state)
+    replay.reseed(seed)  # the minibatches of this seed, not the run's next draws
     if not len(replay):
         raise ValueError("the checkpoint's replay is empty")
     optimiser = torch.optim.Adam(q.parameters(), lr=cfg.critic_lr)

@@ -52,6 +52,7 @@ def head_gradients(run_dir: Path, batches: int, seed: int = 0) -> dict:
     replay = ReplayBuffer(cfg.replay_size, learner.obs_dim, learner.action_dim, K, seed=seed,
                           n_step=cfg.n_step, gamma=cfg.gamma)
     replay.load_state_dict(load_replay(run_dir))
+    replay.reseed(seed)  # the minibatches of this seed, not the run's next draws
     weights = getattr(learner, "head_weights", None)
     weights = torch.ones(K) if weights is None else weights
     critic_params = [p for n, p in s.critic.named_parameters() if n in SHARED]
@@ -124,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(text, end="")
     if args.out is not None:
-        args.out.write_text(f"`scripts/gradient_shares.py {args.run} --batches {args.batches}`\n\n{text}")
+        args.out.write_text(f"`scripts/gradient_shares.py {args.run} --batches {args.batches} --seed {args.seed}`\n\n{text}")
     return 0
 
 

@@ -183,6 +183,7 @@ def measure(run_dir: Path, task: str | None, overrides: dict, init: str, updates
                           n_step=cfg.n_step, gamma=cfg.gamma, rewarded_fraction=cfg.rewarded_fraction,
                           rare_share=cfg.rare_share, returns=cfg.self_imitation > 0)
     replay.load_state_dict(replay_state)
+    replay.reseed(seed)  # the minibatches of this seed, not the run's next draws
     added = add_composed(run, replay, head, composed_steps, seed=seed, progress=progress) if composed_steps else None
     if added:
         replay_state = replay.state_dict()

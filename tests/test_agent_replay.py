@@ -72,6 +72,15 @@ def test_state_dict_round_trip():
     assert partial.state_dict()["data"].shape[0] == 2  # only the filled part
     with pytest.raises(ValueError):
         ReplayBuffer(6, 3, 2, 4).load_state_dict(state)
+    # reseed: a loaded buffer draws as a fresh buffer of that seed with the same contents does
+    fresh, loaded = ReplayBuffer(5, 3, 2, 4, seed=11), ReplayBuffer(5, 3, 2, 4)
+    _fill(fresh, 7)  # the saved buffer's contents
+    loaded.load_state_dict(state)
+    loaded.reseed(11)
+    assert _same(fresh.sample(8), loaded.sample(8))
+    loaded.reseed(12)
+    other.load_state_dict(state)
+    assert not _same(loaded.sample(8), other.sample(8))
 
 
 def test_state_dict_loads_with_weights_only(tmp_path):

@@ -532,6 +532,7 @@ def test_gradient_shares_split_the_shared_layers_gradient_into_the_heads(tmp_pat
     replay = ReplayBuffer(cfg.replay_size, learner.obs_dim, learner.action_dim, 6, seed=5, n_step=cfg.n_step,
                           gamma=cfg.gamma)
     replay.load_state_dict(load_replay(run))
+    replay.reseed(5)
     b = learner.normalised(replay.sample(cfg.batch_size))  # the script's first minibatch
     with torch.no_grad():
         y = td_target(b.rewards, s.target_critic(b.next_obs, s.target_actor(b.next_obs)), 1.0 - b.terminal,
@@ -550,6 +551,8 @@ def test_gradient_shares_split_the_shared_layers_gradient_into_the_heads(tmp_pat
         assert measured[name].shape == (6, flat.size)
         np.testing.assert_allclose(measured[name].sum(axis=0), flat, rtol=1e-4, atol=1e-6)
         assert script["shares"](measured[name])["projected share"].sum() == pytest.approx(1.0)
+    other = script["head_gradients"](run, batches=1, seed=6)  # other minibatches
+    assert not np.allclose(other["critic"], measured["critic"])
     alike = script["shares"](np.ones((4, 3)))
     assert alike["projected share"] == pytest.approx([0.25] * 4) and alike["cos"] == pytest.approx([1.0] * 4)
     out = tmp_path / "shares.md"

@@ -311,8 +311,14 @@ class ReplayBuffer:
         """The rewards (N, K) of a `state_dict()`'s transitions, oldest first."""
         return ReplayBuffer.stored_transitions(state)["rewards"]
 
+    def reseed(self, seed: int) -> None:
+        """Draw minibatches from a fresh generator seeded `seed` (a loaded state otherwise goes
+        on with the draws of the run that saved it, whatever seed this buffer was made with)."""
+        self._rng = np.random.default_rng(seed)
+
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore `state_dict()`'s contents; a buffer of other sizes raises ValueError."""
+        """Restore `state_dict()`'s contents, its sampling generator's state too; a buffer of
+        other sizes raises ValueError."""
         dims = tuple(int(x) for x in state["dims"])
         if int(state["capacity"]) != self.capacity or dims != (self.obs_dim, self.action_dim, self.num_rewards):
             raise ValueError(
