@@ -60,6 +60,8 @@ case "$variant" in
     flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4 --update-every 2 --behaviour-tasks $pad_tasks" ;;
   default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-iw-6)  # the same, the gather head weighed 6 (a 7th of the shared layers' gradient, as with 7 heads)
     flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4 --intentional-weight 6 --behaviour-tasks $pad_tasks" ;;
+  default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-iw-6-ue-2)  # the same, one update every 2 decisions
+    flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4 --intentional-weight 6 --update-every 2 --behaviour-tasks $pad_tasks" ;;
   default-task-inputs-segment-td3) flags="--agent default --head-inputs task --schedule segment --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-td3)           flags="--agent default --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-b256)          flags="--agent default --batch-size 256" ;;
