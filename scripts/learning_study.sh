@@ -22,6 +22,7 @@ tasks=${2:?tasks}; seed=${3:?seed}; steps=${4:?steps}; experiment=${5:-fig3-left
 fork=""  # the agent fields (JSON) that a run started from FROM changes
 # Every other variant is the paper agent with the changes its name lists.
 td3hp="--tau 0.005 --critic-l2 0 --actor-lr 0.001 --critic-lr 0.001"
+repeat4="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4"  # fig5-left's agent (docs/results.md)
 pad_tasks="near(red,pad);near(blue,pad);near(green,pad);near(red,pad)&near(blue,pad);near(red,pad)&near(green,pad);near(blue,pad)&near(green,pad);gather_to_pad"  # fig5-left's 7 pad tasks
 schedule=fixed
 sweep_run=""  # the default agent under a schedule: a run of iu sweep's layout
@@ -52,16 +53,14 @@ case "$variant" in
                          fork='{"self_imitation": 1.0, "self_imitation_baseline": "mean"}' ;;
   default-task-inputs-segment-preact-0.01-bestother) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --bootstrap best-other-head --bootstrap-heads intentional" ;;
   default-task-inputs-segment-preact-0.01-repeat-2) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 2" ;;
-  default-task-inputs-segment-preact-0.01-repeat-4) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4" ;;
-  default-task-inputs-segment-preact-0.01-repeat-4-ue-2) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4 --update-every 2" ;;
-  default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour)  # the segment schedule over the 7 pad tasks' heads only
-    flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4 --behaviour-tasks $pad_tasks" ;;
-  default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-ue-2)  # the same, one update every 2 decisions
-    flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4 --update-every 2 --behaviour-tasks $pad_tasks" ;;
-  default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-iw-6)  # the same, the gather head weighed 6 (a 7th of the shared layers' gradient, as with 7 heads)
-    flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4 --intentional-weight 6 --behaviour-tasks $pad_tasks" ;;
-  default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-iw-6-ue-2)  # the same, one update every 2 decisions
-    flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4 --intentional-weight 6 --update-every 2 --behaviour-tasks $pad_tasks" ;;
+  default-task-inputs-segment-preact-0.01-repeat-4) flags="$repeat4" ;;
+  default-task-inputs-segment-preact-0.01-repeat-4-ue-2) flags="$repeat4 --update-every 2" ;;
+  # the segment schedule over the 7 pad tasks' heads only; -ue-2: one update every 2 decisions;
+  # -iw-6: the gather head's loss terms weighed 6 (6 of the 48 weights, near the 7-task stream's 1 of 7)
+  default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour) flags="$repeat4 --behaviour-tasks $pad_tasks" ;;
+  default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-ue-2) flags="$repeat4 --update-every 2 --behaviour-tasks $pad_tasks" ;;
+  default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-iw-6) flags="$repeat4 --intentional-weight 6 --behaviour-tasks $pad_tasks" ;;
+  default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-iw-6-ue-2) flags="$repeat4 --intentional-weight 6 --update-every 2 --behaviour-tasks $pad_tasks" ;;
   default-task-inputs-segment-td3) flags="--agent default --head-inputs task --schedule segment --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-td3)           flags="--agent default --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-b256)          flags="--agent default --batch-size 256" ;;
