@@ -170,7 +170,7 @@ def curves_figure(groups: dict, scripted: float, at: int | None):
         curves = np.array([[next(row["test_reward"][run["config"]["intentional_index"]]
                                  for row in run["rows"] if row["step"] == s) for s in steps] for run in group])
         style = "-" if tasks > 1 else ":"
-        ax.plot(steps, curves.mean(0), style, color=f"C{n}", label=f"{variant}, {tasks} tasks ({len(group)} seeds)")
+        ax.plot(steps, curves.mean(0), style, color=f"C{n}", label=f"{variant}, {tasks} task{'s' if tasks != 1 else ''} ({len(group)} seed{'s' if len(group) != 1 else ''})")
         if len(group) > 1:
             ax.fill_between(steps, curves.min(0), curves.max(0), color=f"C{n}", alpha=0.15, linewidth=0)
     ax.axhline(scripted, color="0.3", linestyle="--", linewidth=1.0, label=f"scripted pusher ({scripted:.2f})")
