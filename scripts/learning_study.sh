@@ -22,7 +22,9 @@ tasks=${2:?tasks}; seed=${3:?seed}; steps=${4:?steps}; experiment=${5:-fig3-left
 fork=""  # the agent fields (JSON) that a run started from FROM changes
 # Every other variant is the paper agent with the changes its name lists.
 td3hp="--tau 0.005 --critic-l2 0 --actor-lr 0.001 --critic-lr 0.001"
-repeat4="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 4"  # fig5-left's agent (docs/results.md)
+masked="--agent default --head-inputs task"  # heads that read only their task's objects
+segment_preact="$masked --schedule segment --preact-l2 0.01"  # the segment schedule, pre-activation L2 0.01
+repeat4="$segment_preact --action-repeat 4"  # fig5-left's agent (docs/results.md)
 pad_tasks="near(red,pad);near(blue,pad);near(green,pad);near(red,pad)&near(blue,pad);near(red,pad)&near(green,pad);near(blue,pad)&near(green,pad);gather_to_pad"  # fig5-left's 7 pad tasks
 schedule=fixed
 sweep_run=""  # the default agent under a schedule: a run of iu sweep's layout
@@ -36,23 +38,23 @@ case "$variant" in
   default-preact-0.01)   flags="--agent default --preact-l2 0.01" ;;
   default-full-obs)      flags="--agent default --observation full" ;;
   default-observe-red-blue) flags="--agent default --observe red,blue" ;;
-  default-task-inputs)   flags="--agent default --head-inputs task" ;;
-  default-task-inputs-segment) flags="--agent default --head-inputs task --schedule segment" ;;
-  default-task-inputs-composed) flags="--agent default --head-inputs task --schedule composed" ;;
-  default-task-inputs-composed-preact-0.01) flags="--agent default --head-inputs task --schedule composed --preact-l2 0.01" ;;
-  default-task-inputs-learned) flags="--agent default --head-inputs task --schedule learned" ;;
-  default-task-inputs-segment-preact-0.01) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01" ;;
-  default-task-inputs-segment-preact-0.01-rewarded) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --rewarded-fraction 0.5" ;;
-  default-task-inputs-composed-sil-3) flags="--agent default --head-inputs task --schedule composed --self-imitation 3"
+  default-task-inputs)   flags="$masked" ;;
+  default-task-inputs-segment) flags="$masked --schedule segment" ;;
+  default-task-inputs-composed) flags="$masked --schedule composed" ;;
+  default-task-inputs-composed-preact-0.01) flags="$masked --schedule composed --preact-l2 0.01" ;;
+  default-task-inputs-learned) flags="$masked --schedule learned" ;;
+  default-task-inputs-segment-preact-0.01) flags="$segment_preact" ;;
+  default-task-inputs-segment-preact-0.01-rewarded) flags="$segment_preact --rewarded-fraction 0.5" ;;
+  default-task-inputs-composed-sil-3) flags="$masked --schedule composed --self-imitation 3"
                          fork='{"self_imitation": 3.0}' ;;
-  default-task-inputs-composed-preact-0.01-sil-3) flags="--agent default --head-inputs task --schedule composed --preact-l2 0.01 --self-imitation 3"
+  default-task-inputs-composed-preact-0.01-sil-3) flags="$masked --schedule composed --preact-l2 0.01 --self-imitation 3"
                          fork='{"self_imitation": 3.0}' ;;
-  default-task-inputs-composed-preact-0.01-hi-5) flags="--agent default --head-inputs task --schedule composed --preact-l2 0.01 --head-imitation 5"
+  default-task-inputs-composed-preact-0.01-hi-5) flags="$masked --schedule composed --preact-l2 0.01 --head-imitation 5"
                          fork='{"head_imitation": 5.0}' ;;
-  default-task-inputs-segment-preact-0.01-silmean-1) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --self-imitation 1 --self-imitation-baseline mean"
+  default-task-inputs-segment-preact-0.01-silmean-1) flags="$segment_preact --self-imitation 1 --self-imitation-baseline mean"
                          fork='{"self_imitation": 1.0, "self_imitation_baseline": "mean"}' ;;
-  default-task-inputs-segment-preact-0.01-bestother) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --bootstrap best-other-head --bootstrap-heads intentional" ;;
-  default-task-inputs-segment-preact-0.01-repeat-2) flags="--agent default --head-inputs task --schedule segment --preact-l2 0.01 --action-repeat 2" ;;
+  default-task-inputs-segment-preact-0.01-bestother) flags="$segment_preact --bootstrap best-other-head --bootstrap-heads intentional" ;;
+  default-task-inputs-segment-preact-0.01-repeat-2) flags="$segment_preact --action-repeat 2" ;;
   default-task-inputs-segment-preact-0.01-repeat-4) flags="$repeat4" ;;
   default-task-inputs-segment-preact-0.01-repeat-4-ue-2) flags="$repeat4 --update-every 2" ;;
   # the segment schedule over the 7 pad tasks' heads only; -ue-2: one update every 2 decisions;
@@ -61,7 +63,7 @@ case "$variant" in
   default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-ue-2) flags="$repeat4 --update-every 2 --behaviour-tasks $pad_tasks" ;;
   default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-iw-6) flags="$repeat4 --intentional-weight 6 --behaviour-tasks $pad_tasks" ;;
   default-task-inputs-segment-preact-0.01-repeat-4-pad-behaviour-iw-6-ue-2) flags="$repeat4 --intentional-weight 6 --update-every 2 --behaviour-tasks $pad_tasks" ;;
-  default-task-inputs-segment-td3) flags="--agent default --head-inputs task --schedule segment --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
+  default-task-inputs-segment-td3) flags="$masked --schedule segment --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-td3)           flags="--agent default --twin-critics true --target-noise 0.2 --actor-delay 2" ;;
   default-b256)          flags="--agent default --batch-size 256" ;;
   paper)                 flags="--agent paper" ;;
