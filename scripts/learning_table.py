@@ -15,6 +15,10 @@ training rate (environment steps per second of wall time, evaluations included).
 
 `--plot` also draws the intentional task's test reward against steps, one curve per row (mean
 over seeds, min-max band), with the scripted pusher's level as a dashed line.
+
+`--tasks "T;T;..."` reports the mean test reward of those heads instead of the intentional one's
+(for instance the one-block pad tasks, to compare behaviour schedules under which the intentional
+task is not yet learned); the scripted level is then drawn only where `--scripted` gives it.
 """
 
 from __future__ import annotations
@@ -40,10 +44,12 @@ def load(run: Path) -> dict:
         variant = _preset_of(config.get("agent", {})) or run.resolve().parent.name
         if swept[2] != "fixed":  # another behaviour schedule is another variant
             variant = f"{variant}, {swept[2]}"
-        return {"variant": variant, "tasks": int(swept[1]), "seed": int(swept[3]), "config": config, "rows": rows}
+        return {"variant": variant, "tasks": int(swept[1]), "seed": int(swept[3]), "config": config, "rows": rows,
+                "path": run}
     if not match:
         raise ValueError(f"{run}: run folders are named <variant>-k<tasks>-s<seed> (or an iu sweep's k<tasks>-<schedule>-s<seed>)")
-    return {"variant": match[1], "tasks": int(match[2]), "seed": int(match[3]), "config": config, "rows": rows}
+    return {"variant": match[1], "tasks": int(match[2]), "seed": int(match[3]), "config": config, "rows": rows,
+            "path": run}
 
 
 def _preset_of(agent: dict) -> str | None:
@@ -64,6 +70,33 @@ def _preset_of(agent: dict) -> str | None:
     return None
 
 
+def reported_heads(run: dict, tasks: str | None) -> list[int]:
+    """The heads whose test reward a run's row reports: the intentional one, or those `tasks`
+    (separated by ';') names, each found as `find_task` finds it. ValueError for a task the run's
+    stream does not have."""
+    if tasks is None:
+        return [run["config"]["intentional_index"]]
+    from iu.tasks import find_task
+
+    names = run["config"]["task_names"]
+    heads = []
+    for name in (t.strip() for t in tasks.split(";") if t.strip()):
+        try:
+            heads.append(find_task(names, name))
+        except ValueError:
+            raise ValueError(f"--tasks names {name!r}, which is not a task of {run['path']}'s stream "
+                             f"({'; '.join(names)})") from None
+    if not heads:
+        raise ValueError(f"--tasks names no task: {tasks!r}")
+    return heads
+
+
+def reported(run: dict, row: dict) -> float:
+    """The reported test reward of one evaluation row: the mean over the run's reported heads
+    (main sets them; the intentional head where it has not)."""
+    return float(np.mean([row["test_reward"][k] for k in run.get("heads", [run["config"]["intentional_index"]])]))
+
+
 def summarise(runs: list[dict], at: int | None) -> dict:
     budget = min(r["rows"][-1]["step"] for r in runs) if at is None else at
     finals, heads, q, value, rates, seeds = [], [], [], [], [], []
@@ -71,8 +104,8 @@ def summarise(runs: list[dict], at: int | None) -> dict:
         rows = [row for row in run["rows"] if row["step"] <= budget]
         if not rows or rows[-1]["step"] < budget:
             continue
-        i, gamma = run["config"]["intentional_index"], run["config"]["agent"]["gamma"]
-        finals.append(np.mean([row["test_reward"][i] for row in rows[-WINDOW:]]))
+        gamma = run["config"]["agent"]["gamma"]
+        finals.append(np.mean([reported(run, row) for row in rows[-WINDOW:]]))
         heads.append(np.mean(rows[-1]["test_reward"]))
         q.append(rows[-1].get("q_mean", np.nan))
         value.append(np.mean(rows[-1]["test_reward"]) / (1 - gamma))
@@ -98,6 +131,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="the scripted pusher's level (default: iu eval --scripted on the runs' experiment, deciding as often as the runs do)")
     p.add_argument("--out", type=Path, help="also write the table to this file")
     p.add_argument("--plot", type=Path, help="also draw the learning curves into this PNG (and a PDF beside it)")
+    p.add_argument("--tasks", metavar="T;T;...",
+                   help="report the mean test reward of these tasks' heads, separated by ';' (default: the intentional task's)")
     args = p.parse_args(argv)
     missing = [str(r) for r in args.runs if not r.exists()]
     if missing:  # a folder without config.json is skipped (a glob's plots/), one that is not there is a typo
@@ -105,6 +140,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         runs = [load(r) for r in args.runs if (r / "config.json").is_file()]
+        for run in runs:
+            run["heads"] = reported_heads(run, args.tasks)
     except (OSError, ValueError) as exc:
         print(f"learning_table: {exc}", file=sys.stderr)
         return 2
@@ -112,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         print("learning_table: no run folders given", file=sys.stderr)
         return 2
     scripted = args.scripted
-    if scripted is None:
+    if scripted is None and args.tasks is None:
         from iu.experiments.scripted import scripted_level
 
         first = runs[0]["config"]  # the pusher deciding as often as the runs do
@@ -126,13 +163,14 @@ def main(argv: list[str] | None = None) -> int:
     groups = defaultdict(list)
     for run in runs:
         groups[(run["variant"], run["tasks"])].append(run)
-    lines = [f"| variant | tasks | seeds | step | intentional, last {WINDOW} evaluations | of scripted "
-             f"({scripted:.3f}) | every head | mean Q | greedy value | steps/s |",
+    what = "intentional" if args.tasks is None else "; ".join(t.strip() for t in args.tasks.split(";") if t.strip())
+    lines = [f"| variant | tasks | seeds | step | {what}, last {WINDOW} evaluations | of scripted "
+             f"({'-' if scripted is None else f'{scripted:.3f}'}) | every head | mean Q | greedy value | steps/s |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for (variant, tasks), group in sorted(groups.items()):
         s = summarise(group, args.at)
         lines.append(f"| {variant} | {tasks} | {len(s['seeds'])} | {s['step']:,} | {band(s['final'])} | "
-                     f"{band(s['final'] / scripted, 2)} | {band(s['heads'])} | {band(s['q'], 1)} | "
+                     f"{'-' if scripted is None else band(s['final'] / scripted, 2)} | {band(s['heads'])} | {band(s['q'], 1)} | "
                      f"{band(s['value'], 1)} | {band(s['rate'], 0)} |")
     text = "\n".join(lines) + "\n"
     from iu.experiments.files import print_table
@@ -143,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def plot(groups: dict, scripted: float, path: Path, at: int | None) -> None:
+def plot(groups: dict, scripted: float | None, path: Path, at: int | None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -155,9 +193,10 @@ def plot(groups: dict, scripted: float, path: Path, at: int | None) -> None:
     plt.close(fig)
 
 
-def curves_figure(groups: dict, scripted: float, at: int | None):
-    """The intentional task's test reward of each (variant, tasks) group: the mean over seeds, a
-    min-max band, and the scripted pusher's level."""
+def curves_figure(groups: dict, scripted: float | None, at: int | None):
+    """The reported test reward (the intentional task's, or the mean of the `--tasks` heads') of
+    each (variant, tasks) group: the mean over seeds, a min-max band, and the scripted pusher's
+    level where there is one."""
     import matplotlib.pyplot as plt
 
     from iu.experiments import plots
@@ -167,15 +206,18 @@ def curves_figure(groups: dict, scripted: float, at: int | None):
         steps = sorted(set.intersection(*({row["step"] for row in run["rows"]} for run in group)))
         if at is not None:
             steps = [s for s in steps if s <= at]
-        curves = np.array([[next(row["test_reward"][run["config"]["intentional_index"]]
-                                 for row in run["rows"] if row["step"] == s) for s in steps] for run in group])
+        curves = np.array([[next(reported(run, row) for row in run["rows"] if row["step"] == s) for s in steps]
+                           for run in group])
         style = "-" if tasks > 1 else ":"
         ax.plot(steps, curves.mean(0), style, color=f"C{n}", label=f"{variant}, {tasks} task{'s' if tasks != 1 else ''} ({len(group)} seed{'s' if len(group) != 1 else ''})")
         if len(group) > 1:
             ax.fill_between(steps, curves.min(0), curves.max(0), color=f"C{n}", alpha=0.15, linewidth=0)
-    ax.axhline(scripted, color="0.3", linestyle="--", linewidth=1.0, label=f"scripted pusher ({scripted:.2f})")
-    first = next(iter(groups.values()))[0]["config"]
-    ax.set_title(f"{first['experiment']}: {first['task_names'][first['intentional_index']]}")
+    if scripted is not None:
+        ax.axhline(scripted, color="0.3", linestyle="--", linewidth=1.0, label=f"scripted pusher ({scripted:.2f})")
+    first = next(iter(groups.values()))[0]
+    names = [first["config"]["task_names"][k] for k in first.get("heads", [first["config"]["intentional_index"]])]
+    ax.set_title(f"{first['config']['experiment']}: {names[0] if len(names) == 1 else 'mean of ' + '; '.join(names)}",
+                 fontsize=10 if len(names) == 1 else 8)
     ax.set_xlabel(plots.steps_label(*(run["config"].get("action_repeat", 1)
                                       for group in groups.values() for run in group)))
     ax.set_ylabel("test reward (mean per step)")

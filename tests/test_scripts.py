@@ -95,6 +95,24 @@ def test_learning_table_averages_the_last_three_evaluations_over_seeds(tmp_path:
     assert "no such run folder" in capsys.readouterr().err
 
 
+def test_learning_table_reports_the_named_tasks_heads(tmp_path: Path, capsys) -> None:
+    """--tasks averages the named heads (found as the language finds a task, so spacing does not
+    matter) in place of the intentional one; no scripted level is then assumed."""
+    a = _study_run(tmp_path / "mine-k2-s0", [0.0, 0.1, 0.2, 0.3, 0.4], seed=0)  # far(red, blue) at 0.5 throughout
+    table = runpy.run_path(str(SCRIPTS / "learning_table.py"))["main"]
+    assert table([str(a), "--tasks", "far(red,blue)", "--at", "40000", "--plot", str(tmp_path / "c.png")]) == 0
+    out = capsys.readouterr().out
+    assert "| far(red,blue), last 3 evaluations | of scripted (-) |" in out
+    row = [line for line in out.splitlines() if line.startswith("| mine")][0]
+    assert [c.strip() for c in row.strip("|").split("|")][4:6] == ["0.500", "-"]
+    assert table([str(a), "--tasks", "near(red, blue); far(red, blue)", "--at", "40000"]) == 0
+    row = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| mine")][0]
+    # the last three evaluations' means over both heads: (0.2+0.5)/2, (0.3+0.5)/2, (0.4+0.5)/2 -> 0.4
+    assert [c.strip() for c in row.strip("|").split("|")][4] == "0.400"
+    assert table([str(a), "--tasks", "near(red, green)"]) == 2
+    assert "'near(red, green)', which is not a task of" in capsys.readouterr().err
+
+
 def test_learning_curves_show_a_run_at_zero_and_name_decisions(tmp_path: Path) -> None:
     """A run that never leaves 0 draws above the x axis, not on it; runs that hold each action 4
     steps are plotted against decisions."""
