@@ -18,7 +18,8 @@ over seeds, min-max band), with the scripted pusher's level as a dashed line.
 
 `--tasks "T;T;..."` reports the mean test reward of those heads instead of the intentional one's
 (for instance the one-block pad tasks, to compare behaviour schedules under which the intentional
-task is not yet learned); the scripted level is then drawn only where `--scripted` gives it.
+task is not yet learned; `--label` names the column); the scripted level is then drawn only
+where `--scripted` gives it.
 """
 
 from __future__ import annotations
@@ -133,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plot", type=Path, help="also draw the learning curves into this PNG (and a PDF beside it)")
     p.add_argument("--tasks", metavar="T;T;...",
                    help="report the mean test reward of these tasks' heads, separated by ';' (default: the intentional task's)")
+    p.add_argument("--label", help="the reported column's name in the table and the curves' title (default: the tasks)")
     args = p.parse_args(argv)
     missing = [str(r) for r in args.runs if not r.exists()]
     if missing:  # a folder without config.json is skipped (a glob's plots/), one that is not there is a typo
@@ -163,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
     groups = defaultdict(list)
     for run in runs:
         groups[(run["variant"], run["tasks"])].append(run)
-    what = "intentional" if args.tasks is None else "; ".join(t.strip() for t in args.tasks.split(";") if t.strip())
+    what = args.label or ("intentional" if args.tasks is None else "; ".join(t.strip() for t in args.tasks.split(";") if t.strip()))
     lines = [f"| variant | tasks | seeds | step | {what}, last {WINDOW} evaluations | of scripted "
              f"({'-' if scripted is None else f'{scripted:.3f}'}) | every head | mean Q | greedy value | steps/s |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -177,23 +179,23 @@ def main(argv: list[str] | None = None) -> int:
 
     print_table(text, args.out)
     if args.plot:
-        plot(groups, scripted, args.plot, args.at)
+        plot(groups, scripted, args.plot, args.at, args.label)
     return 0
 
 
-def plot(groups: dict, scripted: float | None, path: Path, at: int | None) -> None:
+def plot(groups: dict, scripted: float | None, path: Path, at: int | None, label: str | None = None) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig = curves_figure(groups, scripted, at)
+    fig = curves_figure(groups, scripted, at, label)
     fig.savefig(path)
     fig.savefig(path.with_suffix(".pdf"))
     plt.close(fig)
 
 
-def curves_figure(groups: dict, scripted: float | None, at: int | None):
+def curves_figure(groups: dict, scripted: float | None, at: int | None, label: str | None = None):
     """The reported test reward (the intentional task's, or the mean of the `--tasks` heads') of
     each (variant, tasks) group: the mean over seeds, a min-max band, and the scripted pusher's
     level where there is one."""
@@ -216,8 +218,8 @@ def curves_figure(groups: dict, scripted: float | None, at: int | None):
         ax.axhline(scripted, color="0.3", linestyle="--", linewidth=1.0, label=f"scripted pusher ({scripted:.2f})")
     first = next(iter(groups.values()))[0]
     names = [first["config"]["task_names"][k] for k in first.get("heads", [first["config"]["intentional_index"]])]
-    ax.set_title(f"{first['config']['experiment']}: {names[0] if len(names) == 1 else 'mean of ' + '; '.join(names)}",
-                 fontsize=10 if len(names) == 1 else 8)
+    what = label or (names[0] if len(names) == 1 else "mean of " + "; ".join(names))
+    ax.set_title(f"{first['config']['experiment']}: {what}", fontsize=10 if len(what) < 60 else 8)
     ax.set_xlabel(plots.steps_label(*(run["config"].get("action_repeat", 1)
                                       for group in groups.values() for run in group)))
     ax.set_ylabel("test reward (mean per step)")

@@ -105,8 +105,10 @@ def test_learning_table_reports_the_named_tasks_heads(tmp_path: Path, capsys) ->
     assert "| far(red,blue), last 3 evaluations | of scripted (-) |" in out
     row = [line for line in out.splitlines() if line.startswith("| mine")][0]
     assert [c.strip() for c in row.strip("|").split("|")][4:6] == ["0.500", "-"]
-    assert table([str(a), "--tasks", "near(red, blue); far(red, blue)", "--at", "40000"]) == 0
-    row = [line for line in capsys.readouterr().out.splitlines() if line.startswith("| mine")][0]
+    assert table([str(a), "--tasks", "near(red, blue); far(red, blue)", "--at", "40000", "--label", "both"]) == 0
+    out = capsys.readouterr().out
+    assert "| both, last 3 evaluations |" in out
+    row = [line for line in out.splitlines() if line.startswith("| mine")][0]
     # the last three evaluations' means over both heads: (0.2+0.5)/2, (0.3+0.5)/2, (0.4+0.5)/2 -> 0.4
     assert [c.strip() for c in row.strip("|").split("|")][4] == "0.400"
     assert table([str(a), "--tasks", "near(red, green)"]) == 2
