@@ -205,6 +205,10 @@ def curves_figure(groups: dict, scripted: float | None, at: int | None, label: s
 
     fig, ax = plt.subplots(figsize=(7.0, 4.4), dpi=150)
     for n, ((variant, tasks), group) in enumerate(sorted(groups.items())):
+        if at is not None:  # as in the table: only the runs that reached the budget
+            group = [run for run in group if run["rows"][-1]["step"] >= at]
+            if not group:
+                continue
         steps = sorted(set.intersection(*({row["step"] for row in run["rows"]} for run in group)))
         if at is not None:
             steps = [s for s in steps if s <= at]
@@ -225,7 +229,7 @@ def curves_figure(groups: dict, scripted: float | None, at: int | None, label: s
     ax.set_ylabel("test reward (mean per step)")
     plots.reward_ylim(ax)  # from a little below 0: a run that stays at 0 shows above the axis
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, frameon=False, loc="center left")
+    ax.legend(fontsize=7, frameon=False, loc="best")
     fig.tight_layout()
     return fig
 

@@ -130,6 +130,13 @@ def test_learning_curves_show_a_run_at_zero_and_name_decisions(tmp_path: Path) -
     bottom, top = ax.get_ylim()
     assert bottom < 0.0 and top >= 0.5
     assert ax.get_xlabel() == "decisions (each held 4 x 0.05 s)"
+    # with a budget, as in the table, a run short of it is left out of its group's curve
+    short = _study_run(tmp_path / "mine-k2-s1", [0.0, 0.1], seed=1)
+    config = json.loads((short / "config.json").read_text())
+    (short / "config.json").write_text(json.dumps({**config, "action_repeat": 4}))
+    fig = module["curves_figure"]({("mine", 2): [module["load"](some), module["load"](short)]}, 0.5, 20_000)
+    (line,) = [l for l in fig.axes[0].get_lines() if l.get_label().startswith("mine")]
+    assert list(line.get_xdata()) == [0, 10_000, 20_000] and "(1 seed)" in line.get_label()
     # runs that hold their actions differently have no one scripted level: it must be given
     other = _study_run(tmp_path / "fine-k2-s0", [0.0, 0.1, 0.2], seed=0)  # action_repeat 1
     assert module["main"]([str(some), str(other)]) == 2
