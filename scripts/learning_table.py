@@ -77,11 +77,12 @@ def reported_heads(run: dict, tasks: str | None) -> list[int]:
     stream does not have."""
     if tasks is None:
         return [run["config"]["intentional_index"]]
+    from iu.experiments.train import behaviour_task_names
     from iu.tasks import find_task
 
     names = run["config"]["task_names"]
     heads = []
-    for name in (t.strip() for t in tasks.split(";") if t.strip()):
+    for name in behaviour_task_names(tasks):
         try:
             heads.append(find_task(names, name))
         except ValueError:
@@ -92,10 +93,14 @@ def reported_heads(run: dict, tasks: str | None) -> list[int]:
     return heads
 
 
+def heads_of(run: dict) -> list[int]:
+    """The run's reported heads: those main set from --tasks, else the intentional one."""
+    return run.get("heads") or reported_heads(run, None)
+
+
 def reported(run: dict, row: dict) -> float:
-    """The reported test reward of one evaluation row: the mean over the run's reported heads
-    (main sets them; the intentional head where it has not)."""
-    return float(np.mean([row["test_reward"][k] for k in run.get("heads", [run["config"]["intentional_index"]])]))
+    """The reported test reward of one evaluation row: the mean over the run's reported heads."""
+    return float(np.mean([row["test_reward"][k] for k in heads_of(run)]))
 
 
 def summarise(runs: list[dict], at: int | None) -> dict:
@@ -165,7 +170,11 @@ def main(argv: list[str] | None = None) -> int:
     groups = defaultdict(list)
     for run in runs:
         groups[(run["variant"], run["tasks"])].append(run)
-    what = args.label or ("intentional" if args.tasks is None else "; ".join(t.strip() for t in args.tasks.split(";") if t.strip()))
+    what = args.label or "intentional"
+    if args.tasks is not None and not args.label:
+        from iu.experiments.train import behaviour_task_names
+
+        what = "; ".join(behaviour_task_names(args.tasks))
     lines = [f"| variant | tasks | seeds | step | {what}, last {WINDOW} evaluations | of scripted "
              f"({'-' if scripted is None else f'{scripted:.3f}'}) | every head | mean Q | greedy value | steps/s |",
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
@@ -221,7 +230,7 @@ def curves_figure(groups: dict, scripted: float | None, at: int | None, label: s
     if scripted is not None:
         ax.axhline(scripted, color="0.3", linestyle="--", linewidth=1.0, label=f"scripted pusher ({scripted:.2f})")
     first = next(iter(groups.values()))[0]
-    names = [first["config"]["task_names"][k] for k in first.get("heads", [first["config"]["intentional_index"]])]
+    names = [first["config"]["task_names"][k] for k in heads_of(first)]
     what = label or (names[0] if len(names) == 1 else "mean of " + "; ".join(names))
     ax.set_title(f"{first['config']['experiment']}: {what}", fontsize=10 if len(what) < 60 else 8)
     ax.set_xlabel(plots.steps_label(*(run["config"].get("action_repeat", 1)
