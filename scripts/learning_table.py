@@ -3,7 +3,8 @@
 
 Run folders are named `<variant>-k<tasks>-s<seed>` (or, inside an `iu sweep` folder,
 `k<tasks>-<schedule>-s<seed>`, whose variant is the preset its agent's values are, "paper" or
-"default", else the sweep folder's name, then its schedule unless that is "fixed"); the runs of
+"default", else the sweep folder's name, then its schedule unless that is "fixed" and no run of the
+same variant under another schedule is in the table); the runs of
 one variant and task count are its seeds. Per row, at a common budget (`--at`, default the largest step every run of the row
 reached): the intentional task's test reward as the mean of each run's last three evaluations
 up to the budget (mean over seeds, min-max), its fraction of the scripted pusher's level, the
@@ -46,11 +47,20 @@ def load(run: Path) -> dict:
         if swept[2] != "fixed":  # another behaviour schedule is another variant
             variant = f"{variant}, {swept[2]}"
         return {"variant": variant, "tasks": int(swept[1]), "seed": int(swept[3]), "config": config, "rows": rows,
-                "path": run}
+                "path": run, "schedule": swept[2]}
     if not match:
         raise ValueError(f"{run}: run folders are named <variant>-k<tasks>-s<seed> (or an iu sweep's k<tasks>-<schedule>-s<seed>)")
     return {"variant": match[1], "tasks": int(match[2]), "seed": int(match[3]), "config": config, "rows": rows,
             "path": run}
+
+
+def name_fixed_schedule(runs: list[dict]) -> None:
+    """Names the fixed schedule in the variant of a sweep's runs when the same sweep's runs under
+    another schedule are in the table too, so that every schedule's row says which it is."""
+    scheduled = {run["variant"].rsplit(", ", 1)[0] for run in runs if run.get("schedule", "fixed") != "fixed"}
+    for run in runs:
+        if run.get("schedule") == "fixed" and run["variant"] in scheduled:
+            run["variant"] = f"{run['variant']}, fixed"
 
 
 def _preset_of(agent: dict) -> str | None:
@@ -147,6 +157,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         runs = [load(r) for r in args.runs if (r / "config.json").is_file()]
+        name_fixed_schedule(runs)
         for run in runs:
             run["heads"] = reported_heads(run, args.tasks)
     except (OSError, ValueError) as exc:

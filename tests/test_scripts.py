@@ -162,6 +162,15 @@ def test_learning_table_names_a_sweep_run_by_the_preset_its_values_are(tmp_path:
     config = json.loads((other / "config.json").read_text())
     (other / "config.json").write_text(json.dumps({**config, "agent": default}))
     assert load(other)["variant"] == "default, uniform"  # another schedule: another row
+    # beside a run under another schedule, the fixed schedule's row says that it is the fixed one
+    fixed = tmp_path / "default" / "mysweep" / "k2-fixed-s0"
+    (fixed / "config.json").write_text(json.dumps({**config, "agent": default}))
+    name_fixed = runpy.run_path(str(SCRIPTS / "learning_table.py"))["name_fixed_schedule"]
+    alone, both = [load(fixed)], [load(fixed), load(other)]
+    name_fixed(alone)
+    name_fixed(both)
+    assert [r["variant"] for r in alone] == ["default"]
+    assert [r["variant"] for r in both] == ["default, fixed", "default, uniform"]
 
 
 def test_behaviour_probe_measures_where_the_fist_goes(tmp_path: Path, monkeypatch, capsys) -> None:
