@@ -239,7 +239,7 @@ def curves_figure(groups: dict, scripted: float | None, at: int | None, label: s
         if len(group) > 1:
             ax.fill_between(steps, curves.min(0), curves.max(0), color=f"C{n}", alpha=0.15, linewidth=0)
     if scripted is not None:
-        ax.axhline(scripted, color="0.3", linestyle="--", linewidth=1.0, label=f"scripted pusher ({scripted:.2f})")
+        ax.axhline(scripted, color="0.3", linestyle="--", linewidth=1.0, label=f"scripted pusher ({scripted:.3g})")
     first = next(iter(groups.values()))[0]
     names = [first["config"]["task_names"][k] for k in heads_of(first)]
     what = label or (names[0] if len(names) == 1 else "mean of " + "; ".join(names))

@@ -130,6 +130,9 @@ def test_learning_curves_show_a_run_at_zero_and_name_decisions(tmp_path: Path) -
     bottom, top = ax.get_ylim()
     assert bottom < 0.0 and top >= 0.5
     assert ax.get_xlabel() == "decisions (each held 4 x 0.05 s)"
+    # a small scripted level keeps its digits in the legend (0.047 is not 0.05)
+    fig = module["curves_figure"](groups, 0.047, None)
+    assert "scripted pusher (0.047)" in [l.get_label() for l in fig.axes[0].get_lines()]
     # with a budget, as in the table, a run short of it is left out of its group's curve
     short = _study_run(tmp_path / "mine-k2-s1", [0.0, 0.1], seed=1)
     config = json.loads((short / "config.json").read_text())
