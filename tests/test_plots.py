@@ -198,13 +198,13 @@ def test_intentional_figures_carry_the_scripted_level(sweep_dir: Path, tmp_path:
     plots.plot_schedules(runs, tmp_path, level)
     assert set(drawn) == {"intentional-fixed", "schedules-k6"}
     for lines in drawn.values():
-        assert [(y, label) for y, _, label in lines] == [(0.862, "scripted pusher (0.86, 50 episodes)")]
+        assert [(y, label) for y, _, label in lines] == [(0.862, "scripted pusher (0.862, 50 episodes)")]
     plots.plot_schedules(runs, tmp_path)  # no reference: no line
     assert drawn["schedules-k6"] == []
-    coarse = ScriptedLevel("fig3-left", "near(red, blue)", 0.5, 0.9, 50, 0, action_repeat=4)
+    coarse = ScriptedLevel("fig3-left", "near(red, blue)", 0.047, 0.9, 50, 0, action_repeat=4)
     plots.plot_intentional(runs, tmp_path, "fixed", coarse)
     assert [label for _, _, label in drawn["intentional-fixed"]] == \
-        ["scripted pusher (0.50, 50 episodes, deciding every 4 x 0.05 s)"]
+        ["scripted pusher (0.047, 50 episodes, deciding every 4 x 0.05 s)"]
     # a run that decides every 0.2 s is compared with the pusher deciding as often
     asked = []
     monkeypatch.setattr(plots, "_scripted_reference", lambda *a: asked.append(a))

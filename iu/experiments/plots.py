@@ -369,11 +369,12 @@ def plot_intentional(runs: list[RunData], out_dir: Path, schedule: str, referenc
 
 
 def _draw_reference(ax, reference) -> None:
-    """The scripted pusher's level (a `ScriptedLevel`, or None: nothing) as a dashed line."""
+    """The scripted pusher's level (a `ScriptedLevel`, or None: nothing) as a dashed line, labelled
+    with 3 significant digits (fig5-right's 0.047 is not 0.05)."""
     if reference is not None:
         every = "" if reference.action_repeat == 1 else f", deciding every {reference.action_repeat} x 0.05 s"
         ax.axhline(reference.reward, color="0.3", linestyle="--", linewidth=1.0,
-                   label=f"scripted pusher ({reference.reward:.2f}, {reference.episodes} episodes{every})")
+                   label=f"scripted pusher ({reference.reward:.3g}, {reference.episodes} episodes{every})")
 
 
 def plot_schedules(runs: list[RunData], out_dir: Path, reference=None) -> list[Path]:
