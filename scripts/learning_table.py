@@ -8,7 +8,9 @@ same variant under another schedule is in the table); the runs of
 one variant and task count are its seeds. Per row, at a common budget (`--at`, default the largest step every run of the row
 reached): the intentional task's test reward as the mean of each run's last three evaluations
 up to the budget (mean over seeds, min-max), its fraction of the scripted pusher's level, the
-mean of every head's last evaluation, the critic's mean Q (replayed actions, every head) against
+curve's mean to the budget (the area under the test-reward curve from step 0 to the budget,
+divided by the budget: of two runs at one level, the one that got there sooner has the larger),
+the mean of every head's last evaluation, the critic's mean Q (replayed actions, every head) against
 the value of the greedy policies' measured mean reward (`mean reward / (1 - gamma)`), and the
 training rate (environment steps per second of wall time, evaluations included).
 
@@ -115,20 +117,31 @@ def reported(run: dict, row: dict) -> float:
 
 def summarise(runs: list[dict], at: int | None) -> dict:
     budget = min(r["rows"][-1]["step"] for r in runs) if at is None else at
-    finals, heads, q, value, rates, seeds = [], [], [], [], [], []
+    finals, areas, heads, q, value, rates, seeds = [], [], [], [], [], [], []
     for run in runs:
         rows = [row for row in run["rows"] if row["step"] <= budget]
         if not rows or rows[-1]["step"] < budget:
             continue
         gamma = run["config"]["agent"]["gamma"]
         finals.append(np.mean([reported(run, row) for row in rows[-WINDOW:]]))
+        areas.append(curve_mean(run, rows))
         heads.append(np.mean(rows[-1]["test_reward"]))
         q.append(rows[-1].get("q_mean", np.nan))
         value.append(np.mean(rows[-1]["test_reward"]) / (1 - gamma))
         rates.append(rows[-1]["step"] / rows[-1]["wall_s"])
         seeds.append(run["seed"])
-    return {"step": budget, "seeds": seeds, "final": np.array(finals), "heads": np.array(heads),
+    return {"step": budget, "seeds": seeds, "final": np.array(finals), "area": np.array(areas), "heads": np.array(heads),
             "q": np.array(q), "value": np.array(value), "rate": np.array(rates)}
+
+
+def curve_mean(run: dict, rows: list[dict]) -> float:
+    """The reported test reward's mean over steps 0 to the last row's: the area under the curve of
+    its evaluations (trapezoids between them), divided by that step."""
+    steps = np.array([row["step"] for row in rows], dtype=float)
+    reward = np.array([reported(run, row) for row in rows])
+    if len(rows) < 2 or steps[0] != 0:
+        return float("nan")  # no curve from step 0 to measure
+    return float(np.sum((reward[1:] + reward[:-1]) / 2 * np.diff(steps)) / steps[-1])
 
 
 def band(x: np.ndarray, digits: int = 3) -> str:
@@ -187,12 +200,12 @@ def main(argv: list[str] | None = None) -> int:
 
         what = "; ".join(behaviour_task_names(args.tasks))
     lines = [f"| variant | tasks | seeds | step | {what}, last {WINDOW} evaluations | of scripted "
-             f"({'-' if scripted is None else f'{scripted:.3f}'}) | every head | mean Q | greedy value | steps/s |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             f"({'-' if scripted is None else f'{scripted:.3f}'}) | curve's mean to the step | every head | mean Q | greedy value | steps/s |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for (variant, tasks), group in sorted(groups.items()):
         s = summarise(group, args.at)
         lines.append(f"| {variant} | {tasks} | {len(s['seeds'])} | {s['step']:,} | {band(s['final'])} | "
-                     f"{'-' if scripted is None else band(s['final'] / scripted, 2)} | {band(s['heads'])} | {band(s['q'], 1)} | "
+                     f"{'-' if scripted is None else band(s['final'] / scripted, 2)} | {band(s['area'])} | {band(s['heads'])} | {band(s['q'], 1)} | "
                      f"{band(s['value'], 1)} | {band(s['rate'], 0)} |")
     text = "\n".join(lines) + "\n"
     from iu.experiments.files import print_table

@@ -81,6 +81,9 @@ def test_learning_table_averages_the_last_three_evaluations_over_seeds(tmp_path:
     cells = [c.strip() for c in row.strip("|").split("|")]
     # at 30k: seed 0's last three 0.1, 0.2, 0.3 -> 0.2; seed 1's 0.3 -> 0.3; of the scripted 0.5: 0.4 and 0.6
     assert cells[:6] == ["mine", "2", "2", "30,000", "0.250 (0.200-0.300)", "0.50 (0.40-0.60)"]
+    # the curve's mean to 30k (trapezoids): seed 0 (0.05+0.15+0.25)/3 = 0.15, seed 1 (0.15+0.3+0.3)/3 = 0.25;
+    # seed 1 got to its level sooner and has the larger
+    assert cells[6] == "0.200 (0.150-0.250)"
     assert (tmp_path / "c.png").stat().st_size > 0
     (tmp_path / "oddly").mkdir()
     (tmp_path / "oddly" / "config.json").write_text("{}")
