@@ -123,8 +123,9 @@ def summarise(runs: list[dict], at: int | None) -> dict:
         if not rows or rows[-1]["step"] < budget:
             continue
         gamma = run["config"]["agent"]["gamma"]
-        finals.append(np.mean([reported(run, row) for row in rows[-WINDOW:]]))
-        areas.append(curve_mean(run, rows))
+        curve = [reported(run, row) for row in rows]
+        finals.append(np.mean(curve[-WINDOW:]))
+        areas.append(curve_mean([row["step"] for row in rows], curve))
         heads.append(np.mean(rows[-1]["test_reward"]))
         q.append(rows[-1].get("q_mean", np.nan))
         value.append(np.mean(rows[-1]["test_reward"]) / (1 - gamma))
@@ -134,12 +135,11 @@ def summarise(runs: list[dict], at: int | None) -> dict:
             "q": np.array(q), "value": np.array(value), "rate": np.array(rates)}
 
 
-def curve_mean(run: dict, rows: list[dict]) -> float:
-    """The reported test reward's mean over steps 0 to the last row's: the area under the curve of
-    its evaluations (trapezoids between them), divided by that step."""
-    steps = np.array([row["step"] for row in rows], dtype=float)
-    reward = np.array([reported(run, row) for row in rows])
-    if len(rows) < 2 or steps[0] != 0:
+def curve_mean(steps: list[int], reward: list[float]) -> float:
+    """A test-reward curve's mean over steps 0 to its last: the area under its evaluations
+    (trapezoids between them), divided by the last step."""
+    steps, reward = np.asarray(steps, dtype=float), np.asarray(reward, dtype=float)
+    if len(steps) < 2 or steps[0] != 0:
         return float("nan")  # no curve from step 0 to measure
     return float(np.sum((reward[1:] + reward[:-1]) / 2 * np.diff(steps)) / steps[-1])
 
