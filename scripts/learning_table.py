@@ -126,9 +126,10 @@ def summarise(runs: list[dict], at: int | None) -> dict:
         curve = [reported(run, row) for row in rows]
         finals.append(np.mean(curve[-WINDOW:]))
         areas.append(curve_mean([row["step"] for row in rows], curve))
-        heads.append(np.mean(rows[-1]["test_reward"]))
+        every_head = np.mean(rows[-1]["test_reward"])
+        heads.append(every_head)
         q.append(rows[-1].get("q_mean", np.nan))
-        value.append(np.mean(rows[-1]["test_reward"]) / (1 - gamma))
+        value.append(every_head / (1 - gamma))
         rates.append(rows[-1]["step"] / rows[-1]["wall_s"])
         seeds.append(run["seed"])
     return {"step": budget, "seeds": seeds, "final": np.array(finals), "area": np.array(areas), "heads": np.array(heads),
